@@ -249,6 +249,17 @@ def test_single_task_runs_one_model_per_task(small, tmp_path):
     assert load_run(out / "wrong_way").tasks == ("wrong_way",)
 
 
+def test_rows_without_a_known_label_are_not_stepped_over(small, tmp_path):
+    from afford.train.loop import _n_batches
+
+    views = pd.read_parquet(small / "views.parquet")
+    (values, known), = label_arrays(views, ("distance_to_intersection",)).values()
+    n_known = int((known & (views["split"] == "train").to_numpy()).sum())
+    assert 0 < n_known < int((views["split"] == "train").sum())
+    result = train(small, _cfg(tasks=("distance_to_intersection",), epochs=1), tmp_path / "d", progress=False)
+    assert result.step == _n_batches(n_known, 8)
+
+
 @pytest.mark.parametrize("mode", ["label-safe", "paper"])
 def test_augmentations_keep_shape_and_range(mode):
     x = torch.rand(4, 3, 32, 32, generator=torch.Generator().manual_seed(0))
@@ -274,7 +285,7 @@ def test_bad_datasets_are_refused(small, tmp_path):
     v = pd.read_parquet(noval / "views.parquet")
     v["split"] = "train"
     v.to_parquet(noval / "views.parquet")
-    with pytest.raises(InputError, match=r"no usable \(status ok\) rows with split == 'val'"):
+    with pytest.raises(InputError, match=r"no usable rows with split == 'val' \(status ok and a known label"):
         train(noval, _cfg(), tmp_path / "r3", progress=False)
 
 

@@ -170,8 +170,8 @@ def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, de
         ckpt = load_checkpoint(out / "last.pt", config=config)
     with dist.rank_zero_first():  # one process decodes the images, the others reuse its cache
         cache = ImageCache(dataset_dir, size=config.input_size, views=views, progress=show)
-    train_rows, val_rows = _split_rows(cache.views, dataset_dir)
     labels = label_arrays(cache.views, config.tasks)
+    train_rows, val_rows = _split_rows(cache.views, dataset_dir, labels)
 
     # Model and optimizer: the seed fixes the initial weights, a resumed run overwrites them.
     torch.manual_seed(config.seed)
@@ -302,16 +302,24 @@ def _prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> dict | Non
     return load_checkpoint(last, config=config) if resume and last.is_file() else None
 
 
-def _split_rows(views, dataset_dir) -> tuple[np.ndarray, np.ndarray]:
-    """Row numbers (into the cache) of the train and val splits; a missing split raises :class:`InputError`."""
+def _split_rows(views, dataset_dir, labels) -> tuple[np.ndarray, np.ndarray]:
+    """Row numbers (into the cache) of the train and val rows that carry a known label of some task.
+
+    A row with no known label adds nothing to the loss, so it is left out (a single-task distance
+    model then steps only over the views with an intersection ahead). A missing split, or a split
+    without labelled rows, raises :class:`InputError`.
+    """
     where = Path(dataset_dir) / "views.parquet"
     if "split" not in views.columns:
         raise InputError("no 'split' column: assign train/val/test splits first (afford split)", path=where)
     split = views["split"].astype(str).to_numpy()
-    train_rows, val_rows = np.flatnonzero(split == "train"), np.flatnonzero(split == "val")
+    labelled = np.logical_or.reduce([known for _, known in labels.values()])
+    train_rows = np.flatnonzero((split == "train") & labelled)
+    val_rows = np.flatnonzero((split == "val") & labelled)
     for name, rows in (("train", train_rows), ("val", val_rows)):
         if len(rows) == 0:
-            raise InputError(f"no usable (status ok) rows with split == {name!r}", path=where)
+            tasks = ", ".join(labels)
+            raise InputError(f"no usable rows with split == {name!r} (status ok and a known label of {tasks})", path=where)
     return train_rows, val_rows
 
 
