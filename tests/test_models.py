@@ -195,3 +195,21 @@ def test_decoding_to_label_units():
     pp = paper.decode({"heading_angle": torch.tensor([[190.0], [-30.0]]), "num_lanes": torch.tensor([[0.2], [2.6]])})
     assert pp["heading_angle"].tolist() == pytest.approx([-170.0, -30.0])
     assert pp["num_lanes"].tolist() == [1, 3]
+
+
+def test_label_smoothing_caps_confidence_at_its_optimum():
+    """With eps, the loss is minimal (zero gradient) at probability 1 - eps/2 (binary) and 1 - 2 eps/3 (lanes), not at 1."""
+    eps = 0.1
+    heads = Heads(4, ("num_lanes", "wrong_way"), "default")
+    p = 1 - eps / 2
+    probs = torch.tensor([[eps / 3, eps / 3, 1 - 2 * eps / 3]])
+    out = {"wrong_way": torch.tensor([[math.log(p / (1 - p))]], requires_grad=True),
+           "num_lanes": probs.log().clone().requires_grad_(True)}  # fmt: skip
+    targets = {"wrong_way": torch.tensor([1.0]), "num_lanes": torch.tensor([3.0])}
+    known = {"wrong_way": torch.tensor([True]), "num_lanes": torch.tensor([True])}
+    losses = heads.loss(out, targets, known, label_smoothing=eps)
+    sum(losses.values()).backward()
+    assert out["wrong_way"].grad.abs().max() < 1e-5 and out["num_lanes"].grad.abs().max() < 1e-5
+    # Without smoothing the same confident-but-right outputs are still pushed further.
+    plain = heads.loss({k: v.detach().requires_grad_(True) for k, v in out.items()}, targets, known)
+    assert plain["wrong_way"] < losses["wrong_way"]

@@ -292,6 +292,8 @@ def test_bad_datasets_are_refused(small, tmp_path):
 def test_bad_config_values_are_refused():
     with pytest.raises(InputError, match=r"unknown model 'vgg'; available: .*afford-net"):
         TrainConfig(model="vgg")
+    with pytest.raises(InputError, match=r"label smoothing must be in \[0, 0.5\), got 0.5"):
+        TrainConfig(label_smoothing=0.5)
     with pytest.raises(InputError, match=r"unknown task 'lanes'"):
         TrainConfig(tasks="heading_angle,lanes")
     with pytest.raises(InputError, match=r"augment must be one of label-safe, paper, none, got 'flip'"):

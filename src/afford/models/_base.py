@@ -47,9 +47,9 @@ class AffordanceModel(nn.Module):
         """``(N, 3, H, W)`` float in [0, 1] -> ``{task: (N, head_dim)}`` raw outputs."""
         return self.heads(self.trunk(x))
 
-    def loss(self, outputs, targets, known) -> dict[str, torch.Tensor]:
+    def loss(self, outputs, targets, known, *, label_smoothing: float = 0.0) -> dict[str, torch.Tensor]:
         """Masked per-task losses (see :meth:`afford.models.heads.Heads.loss`)."""
-        return self.heads.loss(outputs, targets, known)
+        return self.heads.loss(outputs, targets, known, label_smoothing=label_smoothing)
 
     def decode(self, outputs) -> dict[str, torch.Tensor]:
         """Raw outputs -> label units (see :meth:`afford.models.heads.Heads.decode`)."""

@@ -15,6 +15,12 @@ Two loss modes:
       lanes); heading is NOT wrap-aware, as in the paper; lanes decode by rounding and clipping to 1..3.
     * binary tasks: one output, sigmoid + BCE (computed as BCE-with-logits, the same function, stabler).
 
+Label smoothing (``label_smoothing=eps``, a training option, 0 by default): the binary targets become
+``eps/2`` and ``1 - eps/2`` and the lanes' cross-entropy spreads ``eps`` over the three classes, so a
+head cannot grow arbitrarily confident on a small training set (the validation loss of an
+overconfident head grows without bound; a smoothed one's per-sample loss stays below about
+``-log(eps/3)``). Regression and ``paper``-mode lanes are unaffected.
+
 Every loss is masked: a target whose ``known`` flag is False contributes nothing, neither to the value
 nor to the gradients, whatever garbage (NaN, 1e9) sits in it. Each task's loss is the mean over the known
 samples of the batch (0 when none is known).
@@ -93,7 +99,12 @@ class Heads(nn.Module):
         self.dist_std_m.fill_(max(float(dist_std_m), 1e-3))
 
     def loss(
-        self, outputs: dict[str, torch.Tensor], targets: dict[str, torch.Tensor], known: dict[str, torch.Tensor]
+        self,
+        outputs: dict[str, torch.Tensor],
+        targets: dict[str, torch.Tensor],
+        known: dict[str, torch.Tensor],
+        *,
+        label_smoothing: float = 0.0,
     ) -> dict[str, torch.Tensor]:
         """Masked loss of each task, a scalar each.
 
@@ -105,20 +116,24 @@ class Heads(nn.Module):
             ``{task: (N,) float}`` in label units (degrees, metres, lanes 1..3, 0/1); unknown entries may hold anything.
         known
             ``{task: (N,) bool}``, True where the label is known.
+        label_smoothing
+            ``eps`` in [0, 0.5) for the binary and lanes classification losses (module docstring).
         """
-        return {t: self._task_loss(t, outputs[t].float(), targets[t], known[t]) for t in self.tasks}
+        eps = float(label_smoothing)
+        return {t: self._task_loss(t, outputs[t].float(), targets[t], known[t], eps) for t in self.tasks}
 
-    def _task_loss(self, task: str, out: torch.Tensor, target: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
+    def _task_loss(self, task: str, out: torch.Tensor, target: torch.Tensor, known: torch.Tensor, eps: float) -> torch.Tensor:
         # Zero the unknown targets BEFORE any arithmetic: where() alone would still let a NaN target
         # poison the gradient (0 * NaN), so garbage must never reach the loss function.
         target = torch.where(known, target.to(out.dtype), torch.zeros_like(target, dtype=out.dtype))
-        per_sample = self._per_sample(BY_NAME[task].kind, out, target)
+        per_sample = self._per_sample(BY_NAME[task].kind, out, target, eps)
         per_sample = torch.where(known, per_sample, torch.zeros_like(per_sample))
         return per_sample.sum() / known.sum().clamp(min=1)
 
-    def _per_sample(self, kind: str, out: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def _per_sample(self, kind: str, out: torch.Tensor, target: torch.Tensor, eps: float) -> torch.Tensor:
         if kind == "binary":
-            return F.binary_cross_entropy_with_logits(out[:, 0], target, reduction="none")
+            smoothed = target * (1.0 - eps) + 0.5 * eps
+            return F.binary_cross_entropy_with_logits(out[:, 0], smoothed, reduction="none")
         if self.loss_mode == "paper":
             return (out[:, 0] - target) ** 2
         if kind == "angle":
@@ -129,7 +144,7 @@ class Heads(nn.Module):
             z = (target - self.dist_mean_m) / self.dist_std_m
             return F.smooth_l1_loss(out[:, 0], z, reduction="none", beta=1.0)
         classes = (target.round().long() - 1).clamp(0, len(NUM_LANES_CLASSES) - 1)
-        return F.cross_entropy(out, classes, reduction="none")
+        return F.cross_entropy(out, classes, reduction="none", label_smoothing=eps)
 
     @torch.no_grad()
     def decode(self, outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

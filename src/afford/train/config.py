@@ -50,6 +50,10 @@ class TrainConfig:
         applied exactly as RMSprop weight decay ``2 * l2`` on those kernels only.
     rmsprop_rho, rmsprop_eps
         Keras RMSprop defaults (0.9, 1e-7), not PyTorch's (0.99, 1e-8).
+    label_smoothing
+        ``eps`` for the binary and lanes classification losses while training (0: none; see
+        ``afford.models.heads``). Validation always scores the unsmoothed loss, so best-checkpoint
+        selection compares runs with and without it on the same footing.
     seed
         Seeds initialisation, the epoch shuffles and every step's augmentation/dropout.
     deterministic
@@ -88,6 +92,7 @@ class TrainConfig:
     l2: float = 1e-4
     rmsprop_rho: float = 0.9
     rmsprop_eps: float = 1e-7
+    label_smoothing: float = 0.0
     seed: int = 0
     deterministic: bool = False
     device: str = "auto"
@@ -114,6 +119,7 @@ class TrainConfig:
             (self.batch_size >= 1, f"batch size must be >= 1, got {self.batch_size}"),
             (self.lr > 0, f"learning rate must be > 0, got {self.lr}"),
             (self.l2 >= 0, f"l2 must be >= 0, got {self.l2}"),
+            (0 <= self.label_smoothing < 0.5, f"label smoothing must be in [0, 0.5), got {self.label_smoothing}"),
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (self.max_minutes is None or self.max_minutes > 0, f"max minutes must be > 0, got {self.max_minutes}"),
             (self.input_size is None or self.input_size >= 32, f"input size must be >= 32, got {self.input_size}"),

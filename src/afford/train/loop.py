@@ -213,7 +213,7 @@ def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, de
                     if augment is not None:
                         x = augment(x)
                     with _autocast(device, bf16):
-                        losses = model.loss(net(x), targets, known)
+                        losses = model.loss(net(x), targets, known, label_smoothing=config.label_smoothing)
                     total = sum(losses.values())
                     optimizer.zero_grad(set_to_none=True)
                     total.backward()
