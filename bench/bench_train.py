@@ -133,6 +133,9 @@ def run(console, quick: bool) -> None:
 
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     plan_key = "quick" if quick else "full"
+    # Every core, whatever an earlier benchmark in this process left behind (one run of `make bench`
+    # ended up with 1 intra-op thread after the crop/dataset benchmarks' OpenCV work).
+    torch.set_num_threads(os.cpu_count() or 1)
     cl, bf16 = _cpu_fast_path()
     fast = f"{'channels_last' if cl else 'NCHW'}{' + bf16 autocast' if bf16 else ''} (train); onnxruntime (latency)"
     table = Table(title=f"train / infer on this CPU ({os.cpu_count()} cores, {torch.get_num_threads()} threads)",
