@@ -197,6 +197,19 @@ def test_decoding_to_label_units():
     assert pp["num_lanes"].tolist() == [1, 3]
 
 
+def test_lanes_decode_to_the_median_which_minimises_the_expected_absolute_error():
+    heads = Heads(1, ("num_lanes",), "default")
+    proba = torch.tensor([[0.45, 0.35, 0.20], [0.20, 0.35, 0.45], [0.60, 0.10, 0.30], [0.10, 0.30, 0.60],
+                          [0.50, 0.00, 0.50], [0.30, 0.25, 0.45]])  # fmt: skip
+    pred = heads.decode({"num_lanes": proba.log()})
+    assert pred["num_lanes"].tolist() == [2, 2, 1, 3, 1, 2]
+    classes = torch.tensor([1.0, 2.0, 3.0])
+    expected_abs_err = (proba[:, None, :] * (classes[None, :, None] - classes[None, None, :]).abs()).sum(-1)
+    best = expected_abs_err.min(dim=1).values
+    chosen = expected_abs_err.gather(1, (pred["num_lanes"] - 1)[:, None])[:, 0]
+    assert torch.allclose(chosen, best)  # no other class has a lower expected absolute error
+
+
 def test_label_smoothing_caps_confidence_at_its_optimum():
     """With eps, the loss is minimal (zero gradient) at probability 1 - eps/2 (binary) and 1 - 2 eps/3 (lanes), not at 1."""
     eps = 0.1

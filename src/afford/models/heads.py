@@ -7,7 +7,11 @@ Two loss modes:
       ``(sin t, cos t)``, which is wrap-aware (179 deg and -179 deg are 2 deg apart); decoded with ``atan2``.
     * ``distance_to_intersection`` (regression): one output, the distance standardised with the training
       set's mean and standard deviation (buffers saved in the state dict); Huber loss (SmoothL1, beta 1).
-    * ``num_lanes`` (ordinal): three logits, cross-entropy, decoded to ``argmax + 1`` in 1..3.
+    * ``num_lanes`` (ordinal): three logits, cross-entropy, decoded to the median of the predicted
+      distribution in 1..3 (the smallest class whose cumulative probability reaches 0.5): the decision
+      with the least expected absolute error, which is what the lanes MAE scores. The argmax (best for
+      accuracy alone) differs only when no class holds half the mass, e.g. ``(0.45, 0.35, 0.20)``: argmax
+      says 1 lane, the median 2, whose expected error is 0.65 lanes against 0.75.
     * binary tasks: one logit, BCE-with-logits, decoded to the probability of class 1.
 
 ``paper`` (Sun et al., Sec. IV: one output per task)
@@ -171,7 +175,7 @@ class Heads(nn.Module):
                     proba = F.one_hot(cls, n).float()
                 else:
                     proba = torch.softmax(out, dim=1)
-                    cls = proba.argmax(dim=1)
+                    cls = (proba.cumsum(dim=1) < 0.5).sum(dim=1).clamp(max=n - 1)
                 pred[t] = cls + 1
                 pred[f"{t}_proba"] = proba
         return pred
