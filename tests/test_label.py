@@ -389,3 +389,19 @@ def test_many_views_match_one_by_one(tee):
     together = label_views(tee, pd.DataFrame(rows))
     alone = pd.concat([label_views(tee, pd.DataFrame([r])) for r in rows], ignore_index=True)
     pd.testing.assert_frame_equal(together, alone)
+
+
+def test_travel_heading_across_the_matched_road_is_flagged_not_relabelled(straight):
+    f = labels(
+        straight,
+        view("along", 1, 0, 0.0, 10.0),
+        view("reversed", 1, 0, 180.0, 175.0),  # driving the other way along the axis: not off axis
+        view("across", 1, 0, 80.0, 80.0),  # the car crosses the road: its own street is not in the map
+        view("edge", 1, 0, 45.0, 45.0),
+        view("no_travel", 1, 0, 80.0),
+    )
+    flagged = {vid for vid in f.index if "match:travel_off_axis" in str(val(f, vid, "reasons"))}
+    assert flagged == {"across"}
+    assert val(f, "across", "status") == "ok" and val(f, "across", "heading_angle_deg") == 80.0  # labels as defined
+    strict = labels(straight, view("edge", 1, 0, 45.0, 40.0), config=LabelConfig(off_axis_warn_deg=30.0))
+    assert "match:travel_off_axis" in val(strict, "edge", "reasons")

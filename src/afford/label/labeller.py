@@ -73,6 +73,12 @@ class LabelConfig:
         intersection: intersection_ahead is unknown (``ID:in_junction``) instead
         of 0, "outside the view", or a distance of ~0 m to the junction's centre.
         False gives the literal walk-only rule.
+    off_axis_warn_deg
+        A warning, not a label rule: where the travel heading lies more than this
+        far from the matched road's axis (either direction), the reasons get
+        ``match:travel_off_axis``. The labels stay as defined, but the vehicle is
+        probably not on that road: its own street is missing from the drivable
+        OSM, or it is turning inside a junction (2.8 % of the real SF panoramas).
     """
 
     max_match_m: float = 10.0
@@ -91,6 +97,7 @@ class LabelConfig:
     fov_half_deg: float = 50.0
     max_lanes: int = 3
     unknown_in_junction: bool = True
+    off_axis_warn_deg: float = 45.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -229,6 +236,7 @@ def _label_matched(network, cfg, idx, seg, t, x, y, heading_all, travel_all, has
     tau = np.where(tau_forward, bearing, bearing + 180.0)
     heading_angle = wrap_deg(h - tau)
     out["heading_angle_deg"][idx] = heading_angle
+    reasons.add(idx, has_travel & (axis_between_deg(trav, bearing) > cfg.off_axis_warn_deg), "match:travel_off_axis")
 
     # 4. wrong way
     ww_ref = np.where(oneway != 0, tau, trav)
