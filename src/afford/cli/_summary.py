@@ -32,7 +32,7 @@ def print_label_summary(summary: dict[str, Any], *, title: str, console: Console
     console.print(per)
     if summary["reasons"]:
         why = Table(show_header=True)
-        why.add_column("reason (label unknown)")
+        why.add_column("reason (label unknown; match:* = warning)")
         why.add_column("views", justify="right")
         for code, count in summary["reasons"].items():
             why.add_row(code, f"{count:,}")
