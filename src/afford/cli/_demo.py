@@ -81,8 +81,11 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
 
     # 4. train afford-net, all seven affordances at once, for a bounded time (resumes).
     run_dir = out / "run"
+    # Label smoothing 0.1: without it the classification heads grow overconfident on the 5,500
+    # training views within 2 epochs and the best checkpoint by validation loss is an early one;
+    # with it the best is from epoch 8, better on 6 of 7 affordances on the validation split.
     tcfg = TrainConfig(model="afford-net", tasks=("all",), epochs=200 if not quick else 50, lr=1e-3,
-                       max_minutes=plan["train_minutes"], seed=0)
+                       label_smoothing=0.1, max_minutes=plan["train_minutes"], seed=0)
     resume = (run_dir / "config.json").is_file()
     train(data, tcfg, run_dir, resume=resume, console=console)
 
