@@ -336,3 +336,54 @@ def test_a_task_without_known_test_labels_is_reported_not_evaluated(tmp_path, ru
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "| bike_lane | 0 | - | not evaluated |" in text and "Not evaluated: no view" in text
     assert compare_runs([tmp_path / "rep"]).splitlines()[2].endswith("| - |")
+
+
+# --------------------------------------------------------------------------- thresholds tuned on val
+
+
+def test_best_threshold_maximises_balanced_accuracy():
+    from afford.evaluate import best_threshold
+
+    rng = np.random.default_rng(0)
+    true = (rng.random(400) < 0.1).astype(float)  # a rare positive class, as wrong way is
+    proba = np.clip(0.05 + 0.25 * true + rng.normal(0, 0.06, 400), 0, 1)  # ranks well, never reaches 0.5
+    t = best_threshold(true, proba)
+    assert 0.1 < t < 0.4
+
+    def bal(th):
+        p = proba >= th
+        return 0.5 * (p[true == 1].mean() + (~p[true == 0]).mean())
+
+    grid = np.unique(np.r_[proba, proba - 1e-9, 0.5, 1.0])
+    assert bal(t) == pytest.approx(max(bal(g) for g in grid))
+    assert bal(t) > bal(0.5) + 0.3  # 0.5 predicts no positive at all here
+    assert best_threshold(np.zeros(5), np.linspace(0, 1, 5)) == 0.5  # one class: nothing to tune
+    assert best_threshold(np.array([0, 0, 1, 1.0]), np.array([0.1, 0.2, 0.8, 0.9])) == 0.5  # ties -> nearest 0.5
+
+
+def test_threshold_val_is_tuned_on_val_and_applied_to_test(tmp_path, run_dir, toy, capsys):
+    from afford.evaluate import best_threshold
+
+    out = tmp_path / "rep"
+    metrics = evaluate(run_dir, toy, out=out, config=EvaluateConfig(n_resamples=1000, figures=False, threshold="val"))
+    val_preds = evaluate(run_dir, toy, out=tmp_path / "val", config=EvaluateConfig(n_resamples=1000, figures=False,
+                                                                                  split="val"))
+    table = pd.read_parquet(tmp_path / "val" / "predictions.parquet")
+    for task, th in metrics["thresholds"].items():
+        have = table[f"{task}_true"].notna()
+        assert th == pytest.approx(best_threshold(table.loc[have, f"{task}_true"], table.loc[have, f"{task}_pred"]))
+    assert val_preds["thresholds"] == {t: 0.5 for t in metrics["thresholds"]}
+    test = pd.read_parquet(out / "predictions.parquet")
+    task = "wrong_way"
+    have = test[f"{task}_true"].notna()
+    hard = test.loc[have, f"{task}_pred"] >= metrics["thresholds"][task]
+    y = test.loc[have, f"{task}_true"] == 1
+    expected = 0.5 * (hard[y].mean() + (~hard[~y]).mean())
+    assert metrics["tasks"][task]["metrics"]["balanced_accuracy"]["model"]["value"] == pytest.approx(expected, abs=1e-9)
+    assert "tuned per task for balanced accuracy on the val split" in (out / "report.md").read_text()
+    assert not (out / ".partial-val").exists()
+    with pytest.raises(InputError, match="val split"):
+        evaluate(run_dir, toy, out=tmp_path / "bad", config=EvaluateConfig(split="val", threshold="val"))
+    assert main(["evaluate", str(run_dir), "--dataset", str(toy), "--out", str(tmp_path / "c"), "--threshold",
+                 "often", "--no-figures"]) == 2
+    assert "--threshold must be" in capsys.readouterr().err

@@ -20,7 +20,7 @@ def register(app: typer.Typer) -> None:
         resamples: int = typer.Option(2000, "--resamples", help="Bootstrap resamples (>= 1000)."),
         seed: int = typer.Option(0, "--seed", help="Bootstrap seed (same seed, same CIs)."),
         cluster: str = typer.Option("auto", "--cluster", help="Resample panoramas (pano), views (none), or pano when pano_id exists (auto)."),
-        threshold: float = typer.Option(0.5, "--threshold", help="Probability at or above which a binary affordance is 1."),
+        threshold: str = typer.Option("0.5", "--threshold", help="Probability at or above which a binary affordance is 1, or 'val': per task, the one maximising balanced accuracy on the val split."),
         human: Path | None = typer.Option(None, "--human", help="CSV of human answers: view_id + task columns in label units."),
         baseline_dataset: Path | None = typer.Option(None, "--baseline-dataset", help="Dataset whose train split fits the baselines (default: --dataset)."),
         batch_size: int = typer.Option(64, "--batch-size", help="Inference batch size."),
@@ -34,7 +34,7 @@ def register(app: typer.Typer) -> None:
         from afford.evaluate import evaluate as run_evaluate
 
         config = EvaluateConfig(split=split, which=which, n_resamples=resamples, seed=seed, confidence=0.95,
-                                cluster=cluster, threshold=threshold, batch_size=batch_size, n_examples=examples,
+                                cluster=cluster, threshold=_parse_threshold(threshold), batch_size=batch_size, n_examples=examples,
                                 figures=figures)  # type: ignore[arg-type]
         command = command_line(run, dataset, out, config, human=human, baseline_dataset=baseline_dataset)
         metrics = run_evaluate(run, dataset, out=out, config=config, human=human,
@@ -104,3 +104,14 @@ def register(app: typer.Typer) -> None:
         from afford.evaluate.report import compare_runs
 
         typer.echo(compare_runs(reports))
+
+
+def _parse_threshold(text: str) -> float | str:
+    from afford._errors import InputError
+
+    if text.strip().lower() == "val":
+        return "val"
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(f"--threshold must be a probability in (0, 1) or 'val', got {text!r}") from None

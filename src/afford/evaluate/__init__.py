@@ -48,7 +48,7 @@ from afford.evaluate.report import compare_runs, render_report
 from afford.geo import wrap_deg
 from afford.label.affordances import BY_NAME, NUM_LANES_CLASSES, TASK_NAMES
 
-__all__ = ["SPLITS", "EvaluateConfig", "command_line", "compare_runs", "evaluate", "read_human"]
+__all__ = ["SPLITS", "EvaluateConfig", "best_threshold", "command_line", "compare_runs", "evaluate", "read_human"]
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 _CHUNK_VIEWS = 512  # views per resumable prediction chunk
@@ -68,7 +68,11 @@ class EvaluateConfig:
         Bootstrap settings (see :class:`~afford.evaluate.metrics.BootstrapConfig`); ``cluster="auto"``
         resamples panoramas when the dataset has ``pano_id``.
     threshold
-        Probability at or above which a binary affordance is predicted as 1.
+        Probability at or above which a binary affordance is predicted as 1, or ``"val"``: per
+        binary task, the threshold that maximises balanced accuracy on the ``val`` split of the
+        baseline dataset (the training dataset), then applied unchanged to the evaluated split.
+        A head trained on a rare class (wrong way: 9 % of real SF views) can rank well (ROC AUC
+        0.77) yet never reach 0.5; its balanced accuracy at 0.5 is then 0.5 and says nothing.
     batch_size
         Inference batch size.
     n_examples
@@ -83,7 +87,7 @@ class EvaluateConfig:
     seed: int = 0
     confidence: float = 0.95
     cluster: Cluster = "auto"
-    threshold: float = 0.5
+    threshold: float | str = 0.5
     batch_size: int = 64
     n_examples: int = 6
     figures: bool = True
@@ -93,8 +97,8 @@ class EvaluateConfig:
             raise InputError(f"unknown split {self.split!r}; choose from: {', '.join(SPLITS)}")
         if self.which not in ("best", "last"):
             raise InputError(f"unknown checkpoint {self.which!r}; choose 'best' or 'last'")
-        if not 0.0 < self.threshold < 1.0:
-            raise InputError(f"threshold must be in (0, 1), got {self.threshold}")
+        if self.threshold != "val" and not (isinstance(self.threshold, float | int) and 0.0 < self.threshold < 1.0):
+            raise InputError(f"threshold must be in (0, 1) or 'val', got {self.threshold!r}")
         if self.batch_size < 1 or self.n_examples < 0:
             raise InputError("batch_size must be >= 1 and n_examples >= 0")
         _ = self.bootstrap  # building it validates the bootstrap fields
@@ -195,14 +199,15 @@ def read_human(path: str | Path, *, tasks: tuple[str, ...] = TASK_NAMES) -> pd.D
 
 
 def _predict_split(
-    run: Any, rows: pd.DataFrame, dataset: Path, out: Path, *, key: dict[str, Any], batch_size: int
+    run: Any, rows: pd.DataFrame, dataset: Path, out: Path, *, key: dict[str, Any], batch_size: int,
+    partial_name: str = ".partial",
 ) -> dict[str, np.ndarray]:
     """Predictions for every row, chunked; chunks already on disk for the same ``key`` are reused."""
     from rich.progress import Progress
 
     from afford.evaluate.predict import predict_arrays, read_images, stack_for_run
 
-    partial = out / ".partial"
+    partial = out / partial_name
     meta = partial / "meta.json"
     if meta.is_file() and json.loads(meta.read_text(encoding="utf-8")) != key:
         shutil.rmtree(partial)  # another run, dataset or checkpoint: stale
@@ -233,6 +238,52 @@ def _predict_split(
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
+def best_threshold(true: np.ndarray, proba: np.ndarray) -> float:
+    """The probability threshold that maximises balanced accuracy of ``proba >= t`` against 0/1 ``true``.
+
+    Candidates are midpoints between consecutive distinct probabilities (and 0.5); among equally good
+    ones, the one closest to 0.5. Returns 0.5 when ``true`` holds a single class.
+    """
+    true = np.asarray(true, np.float64) == 1
+    proba = np.asarray(proba, np.float64)
+    n_pos, n_neg = int(true.sum()), int((~true).sum())
+    if n_pos == 0 or n_neg == 0:
+        return 0.5
+    order = np.argsort(-proba, kind="stable")
+    p, t = proba[order], true[order]
+    tp, fp = np.cumsum(t), np.cumsum(~t)  # predicting 1 for the first k+1 rows (highest scores)
+    last = np.r_[np.flatnonzero(np.diff(p) != 0), len(p) - 1]  # cut only between distinct scores
+    bal = 0.5 * (tp[last] / n_pos + 1.0 - fp[last] / n_neg)
+    nxt = np.r_[p[last[:-1] + 1], -np.inf]
+    cand = np.where(np.isfinite(nxt), 0.5 * (p[last] + nxt), p[last] - 1e-6)  # between this score and the next
+    bal = np.r_[0.5, bal]  # predicting 0 everywhere
+    cand = np.r_[np.inf, cand]
+    best = np.flatnonzero(np.isclose(bal, bal.max(), rtol=0, atol=1e-12))
+    choice = cand[best[np.argmin(np.abs(np.clip(cand[best], 0, 1) - 0.5))]]
+    return float(np.clip(choice, 1e-6, 1.0 - 1e-6))
+
+
+def _tune_thresholds(
+    run: Any, views: pd.DataFrame, dataset: Path, out: Path, tasks: tuple[str, ...], key: dict[str, Any],
+    batch_size: int,
+) -> tuple[dict[str, float], str]:
+    """Per binary task, :func:`best_threshold` on the ``val`` split of ``dataset`` (0.5 where val has one class)."""
+    val = views[(views["split"] == "val") & (views["status"] == "ok")].reset_index(drop=True) \
+        if "split" in views.columns else views.iloc[:0]
+    if val.empty:
+        raise InputError("--threshold val needs labelled views in the val split", path=dataset)
+    preds = _predict_split(run, val, dataset, out, key={**key, "split": "val", "tuning": str(dataset)},
+                           batch_size=batch_size, partial_name=".partial-val")
+    thresholds: dict[str, float] = {}
+    for task in tasks:
+        if BY_NAME[task].kind != "binary":
+            continue
+        mask, _, _ = task_rows(val, task)
+        true = val.loc[mask, BY_NAME[task].column].to_numpy(dtype=np.float64)
+        thresholds[task] = best_threshold(true, np.asarray(preds[task], np.float64)[mask])
+    return thresholds, f"tuned per task for balanced accuracy on the val split of {dataset} ({len(val)} views)"
+
+
 # --------------------------------------------------------------------------- per task
 
 
@@ -256,19 +307,19 @@ def _row_error(kind: str, true: np.ndarray, pred: np.ndarray, lanes_proba: np.nd
 
 def _human_block(
     task: str, true: np.ndarray, pred: np.ndarray, human: np.ndarray, base_pred: np.ndarray,
-    groups: np.ndarray | None, cfg: EvaluateConfig,
+    groups: np.ndarray | None, cfg: EvaluateConfig, threshold: float,
 ) -> dict[str, Any]:
     kind = BY_NAME[task].kind
     n = len(true)
     cmp = compare(
-        scorer_for(kind, true, human, cfg.threshold),
-        scorer_for(kind, true, pred, cfg.threshold),
+        scorer_for(kind, true, human, threshold),
+        scorer_for(kind, true, pred, threshold),
         n,
         groups=groups,
         boot=cfg.bootstrap,
         seed=task_seed(cfg.seed + 1, task),
     )
-    base = scorer_for(kind, true, base_pred, cfg.threshold)(np.ones((1, n)))
+    base = scorer_for(kind, true, base_pred, threshold)(np.ones((1, n)))
     metrics = {
         k: {
             "human": v["model"],
@@ -415,7 +466,7 @@ def command_line(
 
     parts = ["afford", "evaluate", str(run_dir), "--dataset", str(dataset), "--out", str(out),
              "--split", config.split, "--which", config.which, "--resamples", str(config.n_resamples),
-             "--seed", str(config.seed), "--cluster", config.cluster, "--threshold", f"{config.threshold:g}"]
+             "--seed", str(config.seed), "--cluster", config.cluster, "--threshold", config.threshold if isinstance(config.threshold, str) else f"{config.threshold:g}"]
     if human is not None:
         parts += ["--human", str(human)]
     if baseline_dataset is not None:
@@ -500,6 +551,13 @@ def evaluate(
            "chunk_views": _CHUNK_VIEWS, "which": config.which}
     out.mkdir(parents=True, exist_ok=True)
     preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)
+    if config.threshold == "val":
+        if base_src == dataset and config.split == "val":
+            raise InputError("--threshold val tunes on the val split: evaluate another split, or give a fixed threshold")
+        thresholds, threshold_note = _tune_thresholds(run, base_views, base_src, out, tasks, key, config.batch_size)
+    else:
+        thresholds = {t: float(config.threshold) for t in tasks}
+        threshold_note = f"fixed at {float(config.threshold):g}"
 
     groups_all = rows["pano_id"].astype(str).to_numpy() if "pano_id" in rows.columns else None
     if config.cluster == "pano" and groups_all is None:
@@ -532,14 +590,14 @@ def evaluate(
             continue
         g = None if use_groups is None else use_groups[mask]
         true, pred = true_all[mask], pred_all[mask]
-        res = evaluate_task(task, true, pred, baseline, groups=g, boot=config.bootstrap, threshold=config.threshold)
+        res = evaluate_task(task, true, pred, baseline, groups=g, boot=config.bootstrap, threshold=thresholds.get(task, 0.5))
         res.update(counts)
         if human_df is not None and task in human_df.columns:
             ans = human_df[task].reindex(rows["view_id"].astype(str)).to_numpy()[mask]
             have = np.isfinite(ans)
             if have.any():
                 res["human"] = _human_block(task, true[have], pred[have], ans[have], baseline.predict(int(have.sum())),
-                                            None if g is None else g[have], config)
+                                            None if g is None else g[have], config, thresholds.get(task, 0.5))
         results[task] = res
         if config.figures:
             figures[task] = _task_figures(task, res, true, pred, baseline.predict(len(true)),
@@ -569,6 +627,8 @@ def evaluate(
         "same_dataset_as_training": views_sha in _flat_strings(run_config),
         "tasks": results,
         "figures": figures,
+        "thresholds": {t: thresholds[t] for t in tasks if BY_NAME[t].kind == "binary"},
+        "threshold_source": threshold_note,
     }
     if human_df is not None:
         matched = int(human_df.index.isin(rows["view_id"].astype(str)).sum())
@@ -583,4 +643,5 @@ def evaluate(
     with atomic_open(out / "report.md", "w", encoding="utf-8") as f:
         f.write(render_report(metrics))
     shutil.rmtree(out / ".partial", ignore_errors=True)
+    shutil.rmtree(out / ".partial-val", ignore_errors=True)
     return metrics

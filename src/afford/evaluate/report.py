@@ -111,6 +111,14 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
     return lines
 
 
+def _thresholds_text(metrics: dict, boot: dict) -> str:
+    th = metrics.get("thresholds")
+    if not th or boot.get("threshold") != "val":
+        return f"{boot['threshold']}"
+    values = ", ".join(f"{t} {v:.3f}" for t, v in th.items())
+    return f"{metrics.get('threshold_source', 'tuned on val')}: {values}"
+
+
 def render_report(metrics: dict[str, Any]) -> str:
     """The whole ``report.md`` for one evaluation (``metrics`` as written to ``metrics.json``)."""
     run, ds, boot = metrics["run"], metrics["dataset"], metrics["config"]
@@ -137,7 +145,8 @@ def render_report(metrics: dict[str, Any]) -> str:
         f"- confidence intervals: {boot['confidence']:.0%} percentile bootstrap, {boot['n_resamples']} resamples, "
         f"seed {boot['seed']}, resampled {cluster}; the difference model - baseline is paired (same resampled "
         "rows); *beats baseline* means that interval excludes 0 on the model's side",
-        f"- binary affordances: predicted class 1 when the probability >= {boot['threshold']}",
+        "- binary affordances: predicted class 1 when the probability >= the threshold, "
+        + _thresholds_text(metrics, boot),
         f"- afford {metrics['afford_version']}",
         "",
     ]
