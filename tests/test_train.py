@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import signal
 import socket
 
@@ -247,6 +248,11 @@ def test_single_task_runs_one_model_per_task(small, tmp_path):
     pred = run.predict(np.zeros((2, 3, 32, 32), np.uint8))
     assert set(pred) == {"heading_angle", "wrong_way"}
     assert load_run(out / "wrong_way").tasks == ("wrong_way",)
+    shutil.rmtree(out / "wrong_way")  # as when the run's --max-minutes ends before the second task starts
+    assert load_run(out).tasks == ("heading_angle",)
+    shutil.rmtree(out / "heading_angle")
+    with pytest.raises(DataNotFoundError, match="no sub-run"):
+        load_run(out)
 
 
 def test_rows_without_a_known_label_are_not_stepped_over(small, tmp_path):

@@ -20,6 +20,7 @@ on ``RUN`` combines them into one :class:`Run` whose model is a :class:`TaskEnse
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,9 @@ from afford._io import atomic_path
 from afford.dataset.reader import resize_images
 from afford.models import AffordanceModel, create_model
 from afford.train.config import TrainConfig
+
+
+log = logging.getLogger(__name__)
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
@@ -175,9 +179,18 @@ def load_run(run_dir: str | Path, which: str = "best") -> Run:
         raise DataNotFoundError("no config.json here: not a training run folder", path=root)
     config = TrainConfig.load(root / "config.json")
     if config.single_task and len(config.tasks) > 1:
-        members = {t: load_run(root / t, which) for t in config.tasks}
+        # A run's deadline (--max-minutes) can end before the later tasks start: load those that did.
+        started = [t for t in config.tasks if (root / t / "config.json").is_file()]
+        if not started:
+            raise DataNotFoundError(f"no sub-run of {', '.join(config.tasks)} was started here", path=root)
+        missing = [t for t in config.tasks if t not in started]
+        if missing:
+            log.warning("%s: %s never started (the run's time limit ended first); loading %s", root,
+                        ", ".join(missing), ", ".join(started))
+        members = {t: load_run(root / t, which) for t in started}
         ensemble = TaskEnsemble({t: r.model for t, r in members.items()}).eval()
-        return Run(ensemble, config, config.tasks, root, min(r.epoch for r in members.values()), min(r.step for r in members.values()))
+        return Run(ensemble, config, tuple(started), root, min(r.epoch for r in members.values()),
+                   min(r.step for r in members.values()))
     ckpt = load_checkpoint(root / f"{which}.pt", config=config)
     model = build_model(config)
     model.load_state_dict(ckpt["model"])
