@@ -35,7 +35,6 @@ from afford.dataset.reader import resize_images
 from afford.models import AffordanceModel, create_model
 from afford.train.config import TrainConfig
 
-
 log = logging.getLogger(__name__)
 
 
