@@ -241,8 +241,9 @@ def _predict_split(
 def best_threshold(true: np.ndarray, proba: np.ndarray) -> float:
     """The probability threshold that maximises balanced accuracy of ``proba >= t`` against 0/1 ``true``.
 
-    Candidates are midpoints between consecutive distinct probabilities (and 0.5); among equally good
-    ones, the one closest to 0.5. Returns 0.5 when ``true`` holds a single class.
+    Candidates are the midpoints between consecutive distinct probabilities, just below the lowest,
+    and "never 1"; among equally good ones, the one closest to 0.5. Returns 0.5 when ``true`` holds a
+    single class.
     """
     true = np.asarray(true, np.float64) == 1
     proba = np.asarray(proba, np.float64)
@@ -541,6 +542,8 @@ def evaluate(
             "no 'train' views to fit the trivial baselines on; pass --baseline-dataset with the training dataset",
             path=base_src,
         )
+    if config.threshold == "val" and base_src == dataset and config.split == "val":
+        raise InputError("--threshold val tunes on the val split: evaluate another split, or give a fixed threshold")
     human_df = read_human(human) if human is not None else None
     run = loaded if loaded is not None else load_run(run_dir, which=config.which)
     tasks = tuple(t for t in TASK_NAMES if t in run.tasks)
@@ -551,12 +554,11 @@ def evaluate(
            "chunk_views": _CHUNK_VIEWS, "which": config.which}
     out.mkdir(parents=True, exist_ok=True)
     preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)
+    thresholds = {t: 0.5 if config.threshold == "val" else float(config.threshold) for t in tasks}
     if config.threshold == "val":
-        if base_src == dataset and config.split == "val":
-            raise InputError("--threshold val tunes on the val split: evaluate another split, or give a fixed threshold")
-        thresholds, threshold_note = _tune_thresholds(run, base_views, base_src, out, tasks, key, config.batch_size)
+        tuned, threshold_note = _tune_thresholds(run, base_views, base_src, out, tasks, key, config.batch_size)
+        thresholds.update(tuned)
     else:
-        thresholds = {t: float(config.threshold) for t in tasks}
         threshold_note = f"fixed at {float(config.threshold):g}"
 
     groups_all = rows["pano_id"].astype(str).to_numpy() if "pano_id" in rows.columns else None
@@ -590,14 +592,14 @@ def evaluate(
             continue
         g = None if use_groups is None else use_groups[mask]
         true, pred = true_all[mask], pred_all[mask]
-        res = evaluate_task(task, true, pred, baseline, groups=g, boot=config.bootstrap, threshold=thresholds.get(task, 0.5))
+        res = evaluate_task(task, true, pred, baseline, groups=g, boot=config.bootstrap, threshold=thresholds[task])
         res.update(counts)
         if human_df is not None and task in human_df.columns:
             ans = human_df[task].reindex(rows["view_id"].astype(str)).to_numpy()[mask]
             have = np.isfinite(ans)
             if have.any():
                 res["human"] = _human_block(task, true[have], pred[have], ans[have], baseline.predict(int(have.sum())),
-                                            None if g is None else g[have], config, thresholds.get(task, 0.5))
+                                            None if g is None else g[have], config, thresholds[task])
         results[task] = res
         if config.figures:
             figures[task] = _task_figures(task, res, true, pred, baseline.predict(len(true)),
