@@ -7,6 +7,7 @@ import os
 import shutil
 import signal
 import socket
+import time
 
 import numpy as np
 import pandas as pd
@@ -248,11 +249,28 @@ def test_single_task_runs_one_model_per_task(small, tmp_path):
     pred = run.predict(np.zeros((2, 3, 32, 32), np.uint8))
     assert set(pred) == {"heading_angle", "wrong_way"}
     assert load_run(out / "wrong_way").tasks == ("wrong_way",)
-    shutil.rmtree(out / "wrong_way")  # as when the run's --max-minutes ends before the second task starts
+    shutil.rmtree(out / "wrong_way")  # as when Ctrl-C ends the run before the second task starts
     assert load_run(out).tasks == ("heading_angle",)
     shutil.rmtree(out / "heading_angle")
     with pytest.raises(DataNotFoundError, match="no sub-run"):
         load_run(out)
+
+
+def test_single_task_time_limit_is_shared_so_every_task_trains(small, tmp_path):
+    from afford.train.loop import _time_share
+
+    out = tmp_path / "st"
+    cfg = _cfg(tasks=("heading_angle", "wrong_way", "bike_lane"), single_task=True, max_minutes=1e-6)
+    result = train(small, cfg, out, progress=False)
+    assert result.stopped_early
+    for task in cfg.tasks:  # the first task's share ran out at once, and still each later one got a step
+        assert load_checkpoint(out / task / "last.pt")["step"] == 1
+        assert (out / task / "best.pt").is_file()
+    assert load_run(out).tasks == cfg.tasks
+    now = time.monotonic()
+    assert _time_share(None, 3) is None
+    assert _time_share(now + 90.0, 3) - now == pytest.approx(30.0, abs=0.5)  # an equal share of what is left
+    assert _time_share(now - 5.0, 2) == pytest.approx(time.monotonic(), abs=0.5)  # past the deadline: none
 
 
 def test_rows_without_a_known_label_are_not_stepped_over(small, tmp_path):

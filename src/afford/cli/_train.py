@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda."),
         compile: bool = typer.Option(False, "--compile", help="torch.compile the model."),
         precision: str = typer.Option("auto", "--precision", help="auto (bf16 autocast on CUDA / CPUs with native bf16) | fp32 | bf16."),
-        max_minutes: float | None = typer.Option(None, "--max-minutes", help="Stop after this many minutes (still writes best/last/metrics)."),
+        max_minutes: float | None = typer.Option(None, "--max-minutes", help="Stop after this many minutes (still writes best/last/metrics); --single-task shares it among the tasks."),
         workers: int = typer.Option(0, "--workers", help="DataLoader worker processes (0: main process)."),
         checkpoint_minutes: float = typer.Option(10.0, "--checkpoint-minutes", help="Mid-epoch checkpoint interval, minutes (0: off)."),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),

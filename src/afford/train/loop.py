@@ -133,20 +133,21 @@ def train(
     console = console or Console(stderr=True)
     deadline = None if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
     config = _resolve(config, dataset_dir)
-    args = (dataset_dir, console, progress, on_step, deadline)
     if not (config.single_task and len(config.tasks) > 1):
-        return _train_one(config, Path(out_dir), resume, *args)
-    # The paper's setup: one model per task, trained in turn into out/<task>/ under one deadline.
+        return _train_one(config, Path(out_dir), resume, dataset_dir, console, progress, on_step, deadline)
+    # The paper's setup: one model per task, trained in turn into out/<task>/. Under --max-minutes each
+    # task gets an equal share of the time still left, so one slow task cannot starve the later ones;
+    # what a task leaves unused (it finished its epochs) passes on to those after it.
     out = Path(out_dir)
     _prepare_run_dir(out, config, resume)
     results: list[TrainResult] = []
-    for task in config.tasks:
-        console.print(f"[bold]single-task run {len(results) + 1}/{len(config.tasks)}: {task}")
+    for i, task in enumerate(config.tasks):
+        console.print(f"[bold]single-task run {i + 1}/{len(config.tasks)}: {task}")
         sub_resume = resume or (out / task / "config.json").is_file()
-        results.append(_train_one(replace(config, tasks=(task,)), out / task, sub_resume, *args))
-        if results[-1].stopped_early:
-            break
-    stopped = len(results) < len(config.tasks) or results[-1].stopped_early
+        share = _time_share(deadline, len(config.tasks) - i)
+        results.append(_train_one(replace(config, tasks=(task,)), out / task, sub_resume, dataset_dir, console,
+                                  progress, on_step, share))  # fmt: skip
+    stopped = any(r.stopped_early for r in results)
     return TrainResult(out, sum(r.best_val for r in results), min(r.epochs_done for r in results),
                        sum(r.step for r in results), stopped)  # fmt: skip
 
@@ -565,6 +566,14 @@ def _progress_bar(console: Console, enabled: bool):
 
 
 # ----------------------------------------------------------------------------- stopping and processes
+
+
+def _time_share(deadline: float | None, tasks_left: int) -> float | None:
+    """The deadline for the next of ``tasks_left`` tasks: an equal share of the time until ``deadline``."""
+    if deadline is None:
+        return None
+    now = time.monotonic()
+    return now + max(0.0, deadline - now) / tasks_left
 
 
 class _StopFlag:
