@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -104,6 +106,20 @@ def test_majority_baseline_has_balanced_accuracy_one_half():
     assert res["class_balance"] == {"0": 16, "1": 24}
     assert res["confusion_matrix"]["model"] == [[0, 16], [0, 24]]
     assert res["confusion_matrix"]["baseline"] == [[16, 0], [24, 0]]
+
+
+def test_a_binary_task_with_one_class_is_not_scoreable(tmp_path):
+    # As bike lane on real SF: no view has one, and balanced accuracy would read 1.0 for everyone.
+    from afford.evaluate.report import compare_runs
+
+    b = fit_baseline(pd.DataFrame({"bike_lane": pd.array([0, 0, 0], dtype="Int8")}), "bike_lane")
+    res = evaluate_task("bike_lane", np.zeros(30), np.full(30, 0.1), b, boot=BOOT)
+    assert res["metrics"]["balanced_accuracy"]["model"]["value"] == pytest.approx(1.0)
+    assert res["unscoreable"].startswith("every evaluated view is class 0")
+    assert "unscoreable" not in evaluate_task("bike_lane", np.tile([0, 1], 15), np.full(30, 0.1), b, boot=BOOT)
+    metrics = {"run": {"path": "r", "config": {"model": "m"}}, "split": "test", "tasks": {"bike_lane": res}}
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    assert compare_runs([tmp_path]).splitlines()[2].endswith("| n/a (one class) |")
 
 
 def test_majority_class_ties_go_to_the_smaller_class():

@@ -116,6 +116,7 @@ def _print_summary(metrics: dict, console) -> None:
             continue
         name = res["primary_metric"]
         m = res["metrics"][name]
+        verdict = "n/a (one class)" if "unscoreable" in res else "yes" if m["beats_baseline"] else "NO"
         table.add_row(task, name, fmt_ci(m["model"], name), fmt_value(m["baseline"]["value"], name),
-                      "yes" if m["beats_baseline"] else "NO", str(res["n_evaluated"]))
+                      verdict, str(res["n_evaluated"]))
     console.print(table)

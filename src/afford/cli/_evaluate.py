@@ -44,6 +44,9 @@ def register(app: typer.Typer) -> None:
             if "skipped" in res:
                 console.print(f"{task}: not evaluated ({res['skipped']})")
                 continue
+            if "unscoreable" in res:
+                console.print(f"{task}: not scoreable ({res['unscoreable']}, n={res['n_evaluated']})")
+                continue
             p = res["primary_metric"]
             m = res["metrics"][p]
             verdict = "beats baseline" if m["beats_baseline"] else "does NOT beat baseline"

@@ -509,7 +509,8 @@ def evaluate_task(
         ``"view"``), ``class_balance`` or ``true_summary``, ``metrics`` (per metric:
         model / baseline / difference with ``value`` and ``ci``, ``beats_baseline``),
         ``primary_metric``, ``beats_baseline`` (on the primary metric) and, for
-        classes, ``confusion_matrix`` of model and baseline.
+        classes, ``confusion_matrix`` of model and baseline; ``unscoreable`` (a
+        reason) when a binary task's rows all hold one class.
     """
     info = BY_NAME[task]
     true = np.asarray(true, np.float64)
@@ -550,6 +551,10 @@ def evaluate_task(
         hard = pred if info.kind == "ordinal" else (pred >= threshold).astype(np.float64)
         base_hard = base_pred if info.kind == "ordinal" else (base_pred >= threshold).astype(np.float64)
         result["class_balance"] = {str(c): int((true == c).sum()) for c in classes}
+        if info.kind == "binary" and len(np.unique(true)) == 1:
+            # Balanced accuracy is then the recall of that one class: 1.0 for the majority baseline
+            # and for any model that never says otherwise. Such a number scores nothing.
+            result["unscoreable"] = f"every evaluated view is class {int(true[0])}: the split cannot score this task"
         result["confusion_matrix"] = {
             "classes": list(classes),
             "model": confusion_matrix(true, hard, classes),

@@ -76,6 +76,8 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
     ]
     if "class_balance" in res:
         lines.append("- class balance (true): " + ", ".join(f"{k}: {v}" for k, v in res["class_balance"].items()))
+    if "unscoreable" in res:
+        lines.append(f"- **not scoreable**: {res['unscoreable']} (the numbers below are shown, not claimed)")
     lines += [
         "",
         "| metric | model [95% CI] | baseline [95% CI] | model - baseline [95% CI] | beats baseline |",
@@ -165,9 +167,10 @@ def render_report(metrics: dict[str, Any]) -> str:
             continue
         p = res["primary_metric"]
         m = res["metrics"][p]
+        verdict = f"not scoreable ({res['unscoreable']})" if "unscoreable" in res else _verdict(m)
         lines.append(
             f"| {task} | {res['n_evaluated']} | {_metric_label(p)} | {fmt_ci(m['model'], p)} "
-            f"| {fmt_ci(m['baseline'], p)} | {_verdict(m)} |"
+            f"| {fmt_ci(m['baseline'], p)} | {verdict} |"
         )
     lines.append("")
     figures = metrics.get("figures", {})
@@ -228,6 +231,9 @@ def compare_runs(reports: list[Path]) -> str:
             if res is None or "skipped" in res:
                 cells.append("-")
                 continue
+            if "unscoreable" in res:
+                cells.append("n/a (one class)")
+                continue
             p = res["primary_metric"]
             entry = res["metrics"][p]
             mark = " ✓" if entry["beats_baseline"] else ""
@@ -235,5 +241,6 @@ def compare_runs(reports: list[Path]) -> str:
         report = (path if path.is_dir() else path.parent).name
         run = Path(m["run"]["path"]).name
         lines.append(f"| {report} | {run} | {m['run']['config'].get('model', '?')} | {m['split']} | " + " | ".join(cells) + " |")
-    lines += ["", "✓: the 95% CI of model - baseline excludes 0 on the model's side (see each report)."]
+    lines += ["", "✓: the 95% CI of model - baseline excludes 0 on the model's side (see each report); "
+              "n/a (one class): every evaluated view has the same label, so the split cannot score that task."]
     return "\n".join(lines)
