@@ -12,9 +12,20 @@ median over a few steps after one warm-up step. Latency = median wall time of on
 batch 1 and batch 32 (``torch.no_grad``, eval mode). The paper model (~7 GMAC per image forward)
 only gets a handful of steps. Every number printed is measured in this run.
 
+What the fast path gains depends on the CPU. With native bf16 (AVX512-BF16 or AMX) it trains in
+bf16 autocast: an earlier session's machine measured afford-net 218 -> 464 images/s (2.13x). Without
+it the arithmetic stays fp32 and only the layout changes: on this project's current machine (AMD
+EPYC, Zen 1: AVX2 with 128-bit FMA units, no native bf16) channels_last gives 1.15-1.27x, and the
+printed GFLOP/s show why little is left to gain: the two cores' fp32 peak is ~64 GFLOP/s (16 FLOP
+per cycle per core at the 2.0 GHz the VM reports), eager training already reaches 43-50 overall and
+its largest convolutions ~60 (torch.profiler), and bf16 autocast there is emulated (7x slower).
+With a GPU present the same table is measured on CUDA too (eager fp32 NCHW, bf16 + channels_last as
+``afford train`` runs there, and that with ``torch.compile``): ``bench/gpu_session.sh`` runs it.
+
 ``torch.compile`` is not in the CPU fast path: measured on this 2-core CPU (afford-net, batch 32),
 compiled training ran 64 (fp32) / 108 (bf16) images/s against 437 for eager channels_last + bf16,
-after a 52 s first step; ``--compile`` stays available for CUDA.
+after a 52 s first step (on the Zen 1 machine: 131-137 against 134 channels_last, after 30-55 s);
+``--compile`` stays available for CUDA.
 """
 
 from __future__ import annotations
@@ -29,7 +40,7 @@ import torch
 from rich.table import Table
 
 from afford.label.affordances import TASK_NAMES
-from afford.models import create_model, list_models
+from afford.models import create_model, forward_gflops, list_models
 from afford.train.loop import _cpu_fast_path  # the exact settings afford train uses on this CPU
 
 # (train batch, train steps, latency repeats) per model, full / quick
@@ -38,6 +49,7 @@ PLAN = {
     "seff-alexnet": {"full": (16, 4, 5), "quick": (8, 1, 2)},
     "paper": {"full": (8, 3, 3), "quick": (2, 1, 1)},
 }
+ROUNDS = {"full": 5, "quick": 1}  # alternating eager / fast rounds for afford-net (the speed-up target)
 QUICK_SKIP_ONNX = {"paper"}  # exporting 214 M parameters alone takes longer than a quick run may
 
 
@@ -53,36 +65,53 @@ def _targets(n: int):
     return targets, {t: torch.ones(n, dtype=torch.bool) for t in TASK_NAMES}
 
 
-def train_rate(name: str, size: int, batch: int, steps: int, *, channels_last: bool, bf16: bool) -> float:
-    """Training images per second (median step time over ``steps`` after one warm-up step)."""
+def _sync(device: str) -> None:
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def train_rate(name: str, size: int, batch: int, steps: int, *, channels_last: bool, bf16: bool,
+               device: str = "cpu", compile_model: bool = False) -> float:  # fmt: skip
+    """Training images per second (median step time over ``steps`` after the warm-up steps)."""
     torch.manual_seed(0)
     model = create_model(name, input_size=size).train()
     fmt = torch.channels_last if channels_last else torch.contiguous_format
-    model = model.to(memory_format=fmt)
+    model = model.to(device, memory_format=fmt)
+    forward = torch.compile(model) if compile_model else model
     opt = torch.optim.RMSprop(model.parameters(), lr=1e-4, alpha=0.9, eps=1e-7)
-    x = torch.rand(batch, 3, size, size).contiguous(memory_format=fmt)
+    x = torch.rand(batch, 3, size, size, device=device).contiguous(memory_format=fmt)
     y, k = _targets(batch)
+    y, k = ({t: v.to(device) for t, v in d.items()} for d in (y, k))
+    warmup = 3 if compile_model or device == "cuda" else 1  # compilation / cuDNN autotuning
     times = []
-    for _ in range(steps + 1):
+    for _ in range(steps + warmup):
+        _sync(device)
         t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = model(x)
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
+            out = forward(x)
         loss = sum(model.loss(out, y, k).values())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        _sync(device)
         times.append(time.perf_counter() - t0)
-    return batch / float(np.median(times[1:]))
+    return batch / float(np.median(times[warmup:]))
 
 
-def torch_latency_ms(model: torch.nn.Module, size: int, batch: int, repeats: int) -> float:
-    x = torch.rand(batch, 3, size, size)
-    with torch.no_grad():
-        model(x)
+def torch_latency_ms(model: torch.nn.Module, size: int, batch: int, repeats: int, *, device: str = "cpu",
+                     channels_last: bool = False, bf16: bool = False) -> float:  # fmt: skip
+    """Median wall time (ms) of one forward pass of ``batch`` images."""
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    x = torch.rand(batch, 3, size, size, device=device).contiguous(memory_format=fmt)
+    with torch.no_grad(), torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
+        for _ in range(3 if device == "cuda" else 1):
+            model(x)
         times = []
         for _ in range(repeats):
+            _sync(device)
             t0 = time.perf_counter()
             model(x)
+            _sync(device)
             times.append(time.perf_counter() - t0)
     return 1000 * float(np.median(times))
 
@@ -150,8 +179,15 @@ def run(console, quick: bool) -> None:
         batch, steps, repeats = PLAN[name][plan_key]
         model = create_model(name).eval()
         size = model.input_size
-        eager_rate = train_rate(name, size, batch, steps, channels_last=False, bf16=False)
-        fast_rate = train_rate(name, size, batch, steps, channels_last=cl, bf16=bf16)
+        # Eager and fast alternate, ``rounds`` times each, and each keeps its median rate: a shared
+        # machine's load drifts over a minute, and measuring one path after the other would charge
+        # that drift to one of them.
+        rounds = ROUNDS[plan_key] if name == "afford-net" else 1
+        eager_runs, fast_runs = [], []
+        for _ in range(rounds):
+            eager_runs.append(train_rate(name, size, batch, steps, channels_last=False, bf16=False))
+            fast_runs.append(train_rate(name, size, batch, steps, channels_last=cl, bf16=bf16))
+        eager_rate, fast_rate = float(np.median(eager_runs)), float(np.median(fast_runs))
         rates[(name, "eager")], rates[(name, "optimized")] = eager_rate, fast_rate
         lat_batches = (1,) if quick and name == "paper" else (1, 32)
         eager_lat = {b: torch_latency_ms(model, size, b, repeats) for b in lat_batches}
@@ -169,4 +205,57 @@ def run(console, quick: bool) -> None:
         ratio = rates[("afford-net", path)] / rates[("paper", path)]
         console.print(f"afford-net trains {ratio:.0f}x faster than paper ({path}); target >= 10x: {'met' if ratio >= 10 else 'NOT met'}")
     gain = rates[("afford-net", "optimized")] / rates[("afford-net", "eager")]
-    console.print(f"afford-net optimized/eager training: {gain:.2f}x; target >= 1.3x: {'met' if gain >= 1.3 else 'NOT met'}")
+    # What the arithmetic reaches: a training step is ~3 forward passes (forward, grad of input, grad of
+    # weights), so a gain that stalls near the CPU's fp32 peak cannot come from layout alone.
+    gf = 3 * forward_gflops(create_model("afford-net"))
+    console.print(f"afford-net training arithmetic: {gf * rates[('afford-net', 'eager')]:.0f} GFLOP/s eager, "
+                  f"{gf * rates[('afford-net', 'optimized')]:.0f} fast (3 x {gf / 3:.3f} GFLOP per image)")  # fmt: skip
+    console.print(f"afford-net optimized/eager training: {gain:.2f}x; target >= 1.3x: {'met' if gain >= 1.3 else 'NOT met'} "
+                  f"(CPU: {torch.backends.cpu.get_cpu_capability()}, native bf16 {'yes' if bf16 else 'no'}; "
+                  f"{'channels_last + bf16 autocast' if bf16 else 'channels_last only: fp32 arithmetic either way'})")  # fmt: skip
+    if torch.cuda.is_available():
+        _run_cuda(console, plan_key)
+
+
+# (train batch, train steps, latency repeats) on CUDA: the paper's batch 32 for every model
+CUDA_PLAN = {"full": (32, 30, 50), "quick": (32, 5, 10)}
+
+
+def _run_cuda(console, plan_key: str, device: str = "cuda") -> None:
+    """The same measurements on the GPU: eager fp32 NCHW against ``afford train``'s CUDA path (bf16
+    autocast + channels_last, cuDNN autotuning), and that path with ``torch.compile``."""
+    torch.backends.cudnn.benchmark = True
+    batch, steps, repeats = CUDA_PLAN[plan_key]
+    table = Table(title=f"train / infer on {torch.cuda.get_device_name() if device == 'cuda' else device}",
+                  caption="eager = fp32 NCHW; fast = bf16 autocast + channels_last (afford train on CUDA); "
+                          "compiled = fast + torch.compile (afford-net only); x = speed-up over eager")  # fmt: skip
+    for col in ("model", "px", "path", "batch", "train img/s", "x", "b1 ms", "b32 ms", "x b32"):
+        table.add_column(col, justify="left" if col in ("model", "path") else "right", no_wrap=col == "model")
+    rates: dict[tuple[str, str], float] = {}
+    for name in list_models():
+        if name not in PLAN:
+            continue
+        size = create_model(name).input_size
+        paths = {"eager": dict(channels_last=False, bf16=False), "fast": dict(channels_last=True, bf16=True)}
+        if name == "afford-net":  # compiling the big two costs minutes of a 15-minute GPU lease
+            paths["compiled"] = dict(channels_last=True, bf16=True, compile_model=True)
+        eager_lat: dict[int, float] = {}
+        for path, kw in paths.items():
+            rates[(name, path)] = rate = train_rate(name, size, batch, steps, device=device, **kw)
+            model = create_model(name).eval().to(device, memory_format=torch.channels_last if kw["channels_last"] else torch.contiguous_format)
+            if kw.get("compile_model"):
+                model = torch.compile(model)
+            lat = {b: torch_latency_ms(model, size, b, repeats, device=device, channels_last=kw["channels_last"], bf16=kw["bf16"]) for b in (1, 32)}
+            eager_lat = eager_lat or lat
+            table.add_row(name if path == "eager" else "", str(size) if path == "eager" else "", path, str(batch), f"{rate:.0f}",
+                          f"{rate / rates[(name, 'eager')]:.2f}", f"{lat[1]:.2f}", f"{lat[32]:.2f}", f"{eager_lat[32] / lat[32]:.2f}")  # fmt: skip
+            del model
+            if device == "cuda":
+                torch.cuda.empty_cache()
+    console.print(table)
+    for path in ("eager", "fast"):
+        if ("paper", path) in rates:
+            ratio = rates[("afford-net", path)] / rates[("paper", path)]
+            console.print(f"CUDA: afford-net trains {ratio:.0f}x faster than paper ({path})")
+    gain = rates[("afford-net", "fast")] / rates[("afford-net", "eager")]
+    console.print(f"CUDA: afford-net fast/eager training: {gain:.2f}x; target >= 1.3x: {'met' if gain >= 1.3 else 'NOT met'}")
