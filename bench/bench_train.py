@@ -15,7 +15,7 @@ only gets a handful of steps. Every number printed is measured in this run.
 What the fast path gains depends on the CPU. With native bf16 (AVX512-BF16 or AMX) it trains in
 bf16 autocast: an earlier session's machine measured afford-net 218 -> 464 images/s (2.13x). Without
 it the arithmetic stays fp32 and only the layout changes: on this project's current machine (AMD
-EPYC, Zen 1: AVX2 with 128-bit FMA units, no native bf16) channels_last gives 1.15-1.27x, and the
+EPYC, Zen 1: AVX2 with 128-bit FMA units, no native bf16) channels_last gives 1.11-1.27x, and the
 printed GFLOP/s show why little is left to gain: the two cores' fp32 peak is ~64 GFLOP/s (16 FLOP
 per cycle per core at the 2.0 GHz the VM reports), eager training already reaches 43-50 overall and
 its largest convolutions ~60 (torch.profiler), and bf16 autocast there is emulated (7x slower).
