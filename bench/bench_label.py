@@ -229,18 +229,9 @@ def _agreement(ours: pd.DataFrame, theirs: pd.DataFrame) -> str:
 
 def run(console, quick: bool = False) -> None:
     try:
-        cores = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, {sorted(cores)[0]})  # one core, as the target says
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core, as the target says
     except (AttributeError, OSError):
-        cores = None
-    try:
-        _run(console, quick)
-    finally:  # the benchmarks after this one get every core back
-        if cores is not None:
-            os.sched_setaffinity(0, cores)
-
-
-def _run(console, quick: bool) -> None:
+        pass
     n_views = 20_000 if quick else 100_000
     n_osmnx = 2_000 if quick else 10_000
     table = Table(title=f"Labelling {n_views:,} views on one core (all seven affordances)")

@@ -17,15 +17,14 @@ bf16 autocast: an earlier session's machine measured afford-net 218 -> 464 image
 it the arithmetic stays fp32 and only the layout changes: on this project's current machine (AMD
 EPYC, Zen 1: AVX2 with 128-bit FMA units, no native bf16) channels_last gives 1.11-1.27x, and the
 printed GFLOP/s show why little is left to gain: the two cores' fp32 peak is ~64 GFLOP/s (16 FLOP
-per cycle per core at the 2.0 GHz the VM reports), eager training already reaches 43-50 overall and
-its largest convolutions ~60 (torch.profiler), and bf16 autocast there is emulated (7x slower).
+per cycle per core at the 2.0 GHz the VM reports) and eager training, run alone, already reaches
+~38 of it; bf16 autocast there would be emulated, so the fast path leaves it off.
 With a GPU present the same table is measured on CUDA too (eager fp32 NCHW, bf16 + channels_last as
 ``afford train`` runs there, and that with ``torch.compile``): ``bench/gpu_session.sh`` runs it.
 
 ``torch.compile`` is not in the CPU fast path: measured on this 2-core CPU (afford-net, batch 32),
 compiled training ran 64 (fp32) / 108 (bf16) images/s against 437 for eager channels_last + bf16,
-after a 52 s first step (on the Zen 1 machine: 131-137 against 134 channels_last, after 30-55 s);
-``--compile`` stays available for CUDA.
+after a 52 s first step; ``--compile`` stays available for CUDA (and is measured in the CUDA table).
 """
 
 from __future__ import annotations
@@ -156,6 +155,14 @@ def ort_latency_ms(model: torch.nn.Module, size: int, batches: tuple[int, ...], 
     return out
 
 
+def _table(title: str, caption: str) -> Table:
+    """The results table, CPU or CUDA: one row per model and path."""
+    table = Table(title=title, caption=caption)
+    for col in ("model", "px", "path", "batch", "train img/s", "x", "b1 ms", "b32 ms", "x b32"):
+        table.add_column(col, justify="left" if col in ("model", "path") else "right", no_wrap=col == "model")
+    return table
+
+
 def run(console, quick: bool) -> None:
     """Print the table (``quick``: fewer steps and repeats, about a minute)."""
     import warnings
@@ -167,10 +174,8 @@ def run(console, quick: bool) -> None:
     torch.set_num_threads(os.cpu_count() or 1)
     cl, bf16 = _cpu_fast_path()
     fast = f"{'channels_last' if cl else 'NCHW'}{' + bf16 autocast' if bf16 else ''} (train); onnxruntime (latency)"
-    table = Table(title=f"train / infer on this CPU ({os.cpu_count()} cores, {torch.get_num_threads()} threads)",
-                  caption=f"eager = fp32 NCHW PyTorch; fast = {fast}; x = speed-up over eager")  # fmt: skip
-    for col in ("model", "px", "path", "batch", "train img/s", "x", "b1 ms", "b32 ms", "x b32"):
-        table.add_column(col, justify="left" if col in ("model", "path") else "right", no_wrap=col == "model")
+    table = _table(f"train / infer on this CPU ({os.cpu_count()} cores, {torch.get_num_threads()} threads)",
+                   f"eager = fp32 NCHW PyTorch; fast = {fast}; x = speed-up over eager")
     load_before = os.getloadavg()[0]
     rates: dict[tuple[str, str], float] = {}
     for name in list_models():
@@ -226,11 +231,9 @@ def _run_cuda(console, plan_key: str, device: str = "cuda") -> None:
     autocast + channels_last, cuDNN autotuning), and that path with ``torch.compile``."""
     torch.backends.cudnn.benchmark = True
     batch, steps, repeats = CUDA_PLAN[plan_key]
-    table = Table(title=f"train / infer on {torch.cuda.get_device_name() if device == 'cuda' else device}",
-                  caption="eager = fp32 NCHW; fast = bf16 autocast + channels_last (afford train on CUDA); "
-                          "compiled = fast + torch.compile (afford-net only); x = speed-up over eager")  # fmt: skip
-    for col in ("model", "px", "path", "batch", "train img/s", "x", "b1 ms", "b32 ms", "x b32"):
-        table.add_column(col, justify="left" if col in ("model", "path") else "right", no_wrap=col == "model")
+    table = _table(f"train / infer on {torch.cuda.get_device_name() if device == 'cuda' else device}",
+                   "eager = fp32 NCHW; fast = bf16 autocast + channels_last (afford train on CUDA); "
+                   "compiled = fast + torch.compile (afford-net only); x = speed-up over eager")
     rates: dict[tuple[str, str], float] = {}
     for name in list_models():
         if name not in PLAN:

@@ -105,7 +105,7 @@ bench_train._run_cuda(Console(width=120, record=True), 'full')
         [ -d $work/runs/$r ] && afford evaluate $work/runs/$r --dataset $ds --split test --threshold val --out $work/reports/$r
     done
     afford compare-runs $work/reports/* || true
-    (cd $work && tar czf "$out/reports.tar.gz" $(cd $work && ls reports/*/metrics.json reports/*/report.md runs/*/metrics.csv runs/*/*/metrics.csv 2>/dev/null))
+    (cd $work && tar czf "$out/reports.tar.gz" $(ls reports/*/metrics.json reports/*/report.md runs/*/metrics.csv runs/*/*/metrics.csv 2>/dev/null))
     stamp "done"
 }
 
