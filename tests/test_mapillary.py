@@ -114,7 +114,7 @@ class FakeMapillary:
 
 
 def _client(sleeps: list[float] | None = None, **kw) -> HttpClient:
-    config = HttpConfig(timeout_s=kw.pop("timeout_s", 0.3), retries=kw.pop("retries", 3), backoff_s=0.001,
+    config = HttpConfig(timeout_s=kw.pop("timeout_s", 10.0), retries=kw.pop("retries", 3), backoff_s=0.001,
                         max_backoff_s=kw.pop("max_backoff_s", 0.01))
     return HttpClient("Mapillary", config, sleep=(sleeps.append if sleeps is not None else (lambda s: None)),
                       is_auth_failure=_is_oauth_failure)
@@ -195,10 +195,10 @@ def test_large_boxes_are_tiled_first(srv):
 
 def test_listing_survives_transient_faults(srv):
     FakeMapillary(srv, _points(6))
-    srv.faults("GET", "/images", [Fault.status(429, retry_after="3"), Fault.status(500), Fault.delay(1.0),
+    srv.faults("GET", "/images", [Fault.status(429, retry_after="3"), Fault.status(500), Fault.delay(2.5),
                                   Fault.truncate()])
     sleeps: list[float] = []
-    with _source(srv, page_limit=100, client=_client(sleeps, retries=4, max_backoff_s=5.0)) as ml:
+    with _source(srv, page_limit=100, client=_client(sleeps, retries=4, max_backoff_s=5.0, timeout_s=1.0)) as ml:
         assert len(list(ml.iter_listing())) == 9
     assert 3.0 in sleeps and srv.count("/images") == 5
 

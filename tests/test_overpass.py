@@ -27,7 +27,7 @@ def answer() -> dict:
 
 
 def config(url: str) -> OverpassConfig:
-    return OverpassConfig(url=url, http=HttpConfig(timeout_s=0.5, retries=2, backoff_s=0.01))
+    return OverpassConfig(url=url, http=HttpConfig(timeout_s=10.0, retries=2, backoff_s=0.01))
 
 
 def test_fetch_writes_cache_and_reuses_it(tmp_path):
@@ -47,7 +47,7 @@ def test_fetch_retries_transient_faults(tmp_path):
     with ReplayServer() as srv:
         srv.route("POST", "/i", json_body=answer())
         srv.faults("POST", "/i", [Fault.status(429, retry_after="0"), Fault.status(504), Fault.truncate()])
-        cfg = OverpassConfig(url=srv.url + "/i", http=HttpConfig(timeout_s=0.5, retries=3, backoff_s=0.01))
+        cfg = OverpassConfig(url=srv.url + "/i", http=HttpConfig(timeout_s=10.0, retries=3, backoff_s=0.01))
         fetch_overpass(BBOX, tmp_path / "m.json", config=cfg, cache_dir=tmp_path / "c")
         assert srv.count("/i") == 4
 

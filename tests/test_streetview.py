@@ -127,7 +127,7 @@ def grid_bodies(rows: int = 3, cols: int = 4) -> dict[str, str]:
 
 
 def _client(sleeps: list[float] | None = None, **kw) -> HttpClient:
-    config = HttpConfig(timeout_s=kw.pop("timeout_s", 0.3), retries=kw.pop("retries", 3), backoff_s=0.001,
+    config = HttpConfig(timeout_s=kw.pop("timeout_s", 10.0), retries=kw.pop("retries", 3), backoff_s=0.001,
                         max_backoff_s=kw.pop("max_backoff_s", 0.01), rate_per_s=0)
     return HttpClient("Street View", config, sleep=(sleeps.append if sleeps is not None else (lambda s: None)))
 
@@ -313,10 +313,10 @@ def test_cli_near_seed_and_options_checks(srv, tmp_path, capsys):
 
 def test_transient_faults_are_retried(srv):
     FakeStreetView(srv, {"sv00": photometa("sv00", 1.0, 2.0, 0.0)})
-    srv.faults("GET", META, [Fault.status(500), Fault.status(429, retry_after="2"), Fault.delay(1.0), Fault.truncate()])
-    srv.faults("GET", TILE, [Fault.status(503), Fault.truncate(), Fault.delay(1.0)])
+    srv.faults("GET", META, [Fault.status(500), Fault.status(429, retry_after="2"), Fault.delay(2.5), Fault.truncate()])
+    srv.faults("GET", TILE, [Fault.status(503), Fault.truncate(), Fault.delay(2.5)])
     sleeps: list[float] = []
-    with StreetViewSource(base_url=srv.url, client=_client(sleeps, retries=4, max_backoff_s=5.0)) as gsv:
+    with StreetViewSource(base_url=srv.url, client=_client(sleeps, retries=4, max_backoff_s=5.0, timeout_s=1.0)) as gsv:
         pano = gsv.find_by_id("sv00")
         image = pano.load_image()
     assert pano.pano_id == "sv00" and image.shape == (64, 128, 3)
