@@ -307,7 +307,7 @@ from afford.imagery.crawl import CrawlConfig, GraphSource, crawl
 
 class Slow(GraphSource):
     def fetch_jpeg(self, pano):
-        time.sleep(0.03)
+        time.sleep(0.1)  # slow enough that a loaded CI cannot finish all 29 before the kill
         return super().fetch_jpeg(pano)
 
 crawl(Slow(build_grid_source().panoramas), {out!r}, seeds=["g_0_0"], config=CrawlConfig(sidecar_every_s=0.0))
