@@ -22,6 +22,7 @@ from afford.dataset.synthetic import make_toy_dataset
 from afford.models import AffordanceModel, Heads, register_model
 from afford.train import TrainConfig, load_checkpoint, load_run, train
 from afford.train.augment import build_augmentation
+from afford.train.precise_bn import recompute_bn_stats
 
 
 @register_model("test-tiny-nobn", input_size=32)
@@ -30,6 +31,15 @@ def _tiny_nobn(*, tasks, input_size, loss):
     trunk = nn.Sequential(nn.Conv2d(3, 8, 3, stride=2), nn.ReLU(), nn.Conv2d(8, 16, 3, stride=2), nn.ReLU(),
                           nn.AdaptiveAvgPool2d(2), nn.Flatten())  # fmt: skip
     return AffordanceModel(name="test-tiny-nobn", trunk=trunk, heads=Heads(64, tasks, loss), input_size=input_size)
+
+
+@register_model("test-tiny-slowbn", input_size=32)
+def _tiny_slowbn(*, tasks, input_size, loss):
+    """A BatchNorm with Keras momentum 0.99 (the ``paper`` model's): its running statistics lag for many steps."""
+    trunk = nn.Sequential(nn.Conv2d(3, 8, 3, stride=2), nn.BatchNorm2d(8, momentum=0.01), nn.ReLU(),
+                          nn.Conv2d(8, 16, 3, stride=2), nn.BatchNorm2d(16, momentum=0.01), nn.ReLU(),
+                          nn.AdaptiveAvgPool2d(2), nn.Flatten())  # fmt: skip
+    return AffordanceModel(name="test-tiny-slowbn", trunk=trunk, heads=Heads(64, tasks, loss), input_size=input_size)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -271,6 +281,49 @@ def test_single_task_time_limit_is_shared_so_every_task_trains(small, tmp_path):
     assert _time_share(None, 3) is None
     assert _time_share(now + 90.0, 3) - now == pytest.approx(30.0, abs=0.5)  # an equal share of what is left
     assert _time_share(now - 5.0, 2) == pytest.approx(time.monotonic(), abs=0.5)  # past the deadline: none
+
+
+def test_precise_bn_sets_running_stats_to_the_average_over_the_batches():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4, momentum=0.01), nn.ReLU()).eval()
+    bn = net[1]
+    batches = [torch.randn(8, 3, 10, 10) * s + m for s, m in ((1.0, 0.0), (2.0, 1.0), (0.5, -3.0))]
+    weights = {k: v.clone() for k, v in net.named_parameters()}
+    assert recompute_bn_stats(net, iter(batches)) == 3
+    with torch.no_grad():
+        feats = [net[0](b) for b in batches]
+    assert torch.allclose(bn.running_mean, torch.cat(feats).mean((0, 2, 3)), atol=1e-5)
+    per_batch_var = torch.stack([f.transpose(0, 1).reshape(4, -1).var(1, unbiased=True) for f in feats])
+    assert torch.allclose(bn.running_var, per_batch_var.mean(0), rtol=1e-4)
+    assert not net.training and bn.momentum == 0.01
+    assert all(torch.equal(v, weights[k]) for k, v in net.named_parameters())
+    before = bn.running_mean.clone()
+    assert recompute_bn_stats(net, iter([])) == 0 and torch.equal(bn.running_mean, before)
+    assert recompute_bn_stats(nn.Linear(2, 2), iter(batches)) == 0  # no BatchNorm: nothing to do
+
+
+def test_precise_bn_in_training_changes_statistics_not_weights(small, tmp_path):
+    runs = {}
+    for n in (0, 4):
+        out = tmp_path / f"pbn{n}"
+        train(small, _cfg(model="test-tiny-slowbn", augment="none", precise_bn=n), out, progress=False)
+        runs[n] = (_weights(out / "last.pt"), pd.read_csv(out / "metrics.csv"))
+    (plain, plain_m), (precise, precise_m) = runs[0], runs[4]
+    stats = {k for k in plain if k.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+    assert all(torch.equal(plain[k], precise[k]) for k in plain if k not in stats)  # same training trajectory
+    assert not torch.allclose(plain["trunk.1.running_mean"], precise["trunk.1.running_mean"])
+    assert not np.allclose(plain_m[plain_m.split == "val"]["total"], precise_m[precise_m.split == "val"]["total"])
+    # What the statistics are for: in eval mode the network should see what it saw in training.
+    cache = ImageCache(small, size=32)
+    x = torch.from_numpy(np.array(cache.array[: 8 * 4])).float().div_(255.0)
+    gap = {}
+    for n in (0, 4):
+        trunk = load_run(tmp_path / f"pbn{n}", which="last").model.trunk
+        with torch.no_grad():
+            trained = trunk.train()(x)
+            gap[n] = float((trunk.eval()(x) - trained).abs().mean() / trained.abs().mean())
+    assert gap[4] < 0.25 * gap[0], gap
+    assert load_run(tmp_path / "pbn4").config.precise_bn == 4
 
 
 def test_rows_without_a_known_label_are_not_stepped_over(small, tmp_path):

@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         single_task: bool = typer.Option(False, "--single-task", help="One model per task (the paper's setup), in RUN/<task>/."),
         resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last.pt."),
         label_smoothing: float = typer.Option(0.0, "--label-smoothing", help="eps for the binary and lanes losses while training (0: none)."),
+        precise_bn: int = typer.Option(0, "--precise-bn", help="Recompute BatchNorm statistics from this many training batches before each validation (0: off)."),
         seed: int = typer.Option(0, "--seed", help="Seed of initialisation, shuffling and augmentation."),
         init_from: Path | None = typer.Option(None, "--init-from", help="Start from this run's (or checkpoint's) weights: fine-tuning."),
         deterministic: bool = typer.Option(False, "--deterministic", help="Deterministic algorithms only (slower on GPU)."),
@@ -48,7 +49,7 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True)
         config = TrainConfig(
             model=model, tasks=tasks, input_size=input_size, loss=loss, augment=augment, single_task=single_task,
-            epochs=epochs, batch_size=batch_size, lr=lr, label_smoothing=label_smoothing, seed=seed, deterministic=deterministic, device=device,
+            epochs=epochs, batch_size=batch_size, lr=lr, label_smoothing=label_smoothing, precise_bn=precise_bn, seed=seed, deterministic=deterministic, device=device,
             compile=compile, precision=precision, max_minutes=max_minutes, workers=workers, checkpoint_minutes=checkpoint_minutes,
             init_from=str(init_from) if init_from is not None else "",
         )  # fmt: skip

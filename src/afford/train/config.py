@@ -54,6 +54,10 @@ class TrainConfig:
         ``eps`` for the binary and lanes classification losses while training (0: none; see
         ``afford.models.heads``). Validation always scores the unsmoothed loss, so best-checkpoint
         selection compares runs with and without it on the same footing.
+    precise_bn
+        Before every validation, recompute each BatchNorm's running statistics from this many batches
+        of (un-augmented) training images with the current weights (0: off, the paper's way).
+        Weights are unaffected; see :mod:`afford.train.precise_bn`.
     seed
         Seeds initialisation, the epoch shuffles and every step's augmentation/dropout.
     deterministic
@@ -93,6 +97,7 @@ class TrainConfig:
     rmsprop_rho: float = 0.9
     rmsprop_eps: float = 1e-7
     label_smoothing: float = 0.0
+    precise_bn: int = 0
     seed: int = 0
     deterministic: bool = False
     device: str = "auto"
@@ -120,6 +125,7 @@ class TrainConfig:
             (self.lr > 0, f"learning rate must be > 0, got {self.lr}"),
             (self.l2 >= 0, f"l2 must be >= 0, got {self.l2}"),
             (0 <= self.label_smoothing < 0.5, f"label smoothing must be in [0, 0.5), got {self.label_smoothing}"),
+            (self.precise_bn >= 0, f"precise BN batches must be >= 0, got {self.precise_bn}"),
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (self.max_minutes is None or self.max_minutes > 0, f"max minutes must be > 0, got {self.max_minutes}"),
             (self.input_size is None or self.input_size >= 32, f"input size must be >= 32, got {self.input_size}"),

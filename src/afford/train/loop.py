@@ -51,6 +51,7 @@ from afford.dataset.reader import ImageCache, label_arrays, read_views, views_ha
 from afford.models import AffordanceModel, model_entry
 from afford.train.augment import build_augmentation
 from afford.train.config import TrainConfig
+from afford.train.precise_bn import batchnorm_layers, recompute_bn_stats
 from afford.train.run import build_model, load_checkpoint, save_checkpoint
 
 
@@ -240,6 +241,8 @@ def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, de
                 epoch_label = pos.epoch + 1
                 if pos.batch >= n_batches:
                     pos.epoch, pos.batch = pos.epoch + 1, 0
+                if config.precise_bn:
+                    _precise_bn(model, cache.array, train_rows, config, dist, device, cuda)
                 val = _validate(model, cache.array, labels, val_rows, config, dist, device, cuda)
                 rows_out = _metric_rows(epoch_label, pos.step, pos.sums, val, config.tasks)
                 pos.history += rows_out
@@ -458,6 +461,31 @@ def _autocast(device: torch.device, bf16: bool):
 
 
 # ----------------------------------------------------------------------------- validation and records
+
+
+def _precise_bn(model, array, train_rows, config, dist, device, cuda) -> None:
+    """Recompute BatchNorm statistics from ``config.precise_bn`` batches of training images; ranks average them.
+
+    The same images every time (the first rows of a permutation seeded by ``config.seed``), so a resumed
+    run recomputes exactly what an uninterrupted one does; no augmentation (evaluation sees none).
+    """
+    order = np.random.default_rng([config.seed, 0xB7]).permutation(train_rows)
+    size = config.batch_size
+    chunks = [order[k : k + size] for k in range(0, min(len(order), config.precise_bn * size), size)]
+
+    def batches():  # every process the same number of batches (SyncBatchNorm gathers in each forward)
+        for chunk in chunks:
+            if len(chunk) >= dist.world:
+                x, _, _ = _load_batch(array, {}, np.sort(chunk[dist.rank :: dist.world]), device, cuda)
+                yield x
+
+    with _autocast(device, config.precision == "bf16"):
+        recompute_bn_stats(model, batches())
+    if dist.world > 1:
+        for bn in batchnorm_layers(model):
+            for buf in (bn.running_mean, bn.running_var):
+                dist.all_reduce(buf)
+                buf.div_(dist.world)
 
 
 @torch.no_grad()
