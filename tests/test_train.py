@@ -23,6 +23,7 @@ from afford.models import AffordanceModel, Heads, register_model
 from afford.train import TrainConfig, load_checkpoint, load_run, train
 from afford.train.augment import build_augmentation
 from afford.train.precise_bn import recompute_bn_stats
+from afford.train.run import build_model
 
 
 @register_model("test-tiny-nobn", input_size=32)
@@ -244,6 +245,20 @@ def test_ddp_two_gloo_processes_agree_and_match_one_process(tmp_path):
     for k in single:
         torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
     assert _same(_weights(tmp_path / "ddp" / "last.pt"), r0)  # rank 0 wrote the checkpoint
+
+
+def test_ddp_precise_bn_gives_every_process_the_same_statistics(tmp_path):
+    ds = make_toy_dataset(tmp_path / "toy", 48, seed=8, size=32)
+    cfg = _cfg(model="test-tiny-slowbn", tasks=("heading_angle",), augment="none", epochs=1, batch_size=8,
+               precision="fp32", precise_bn=3)  # fmt: skip
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
+                                nprocs=2, join=True)  # fmt: skip
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
+    # Each process recomputed from its half of the same 3 batches, then they averaged: one set of statistics.
+    for k in ("trunk.1.running_mean", "trunk.1.running_var", "trunk.4.running_mean", "trunk.4.running_var"):
+        torch.testing.assert_close(r0[k], r1[k])
+    fresh = build_model(cfg)
+    assert not torch.allclose(r0["trunk.1.running_var"], fresh.state_dict()["trunk.1.running_var"])
 
 
 # ----------------------------------------------------------------------------- variants
