@@ -140,7 +140,9 @@ def render_report(metrics: dict[str, Any]) -> str:
         "",
         f"- model: `{run['config'].get('model', '?')}` at {run.get('input_size')} px, tasks: {', '.join(run['tasks'])}; "
         f"checkpoint `{run['which']}` (epoch {run.get('epoch')}, step {run.get('step')}, "
-        f"sha256 {run['checkpoint_sha256'][:12]})",
+        f"sha256 {run['checkpoint_sha256'][:12]})"
+        + (f"; BatchNorm statistics recomputed from {run['config']['precise_bn']} training batches before each "
+           "validation (`--precise-bn`)" if run["config"].get("precise_bn") else ""),
         f"- dataset: views.parquet sha256 {ds['views_sha256'][:12]}, {ds['n_split']} views in split "
         f"`{metrics['split']}`" + (f" from {ds['n_panoramas']} panoramas" if ds.get("n_panoramas") else ""),
         f"- baselines fitted on the train split of `{metrics['baseline_dataset']}` ({metrics['n_baseline_train']} views)",
