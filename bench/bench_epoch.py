@@ -35,7 +35,7 @@ from afford.dataset.synthetic import make_toy_dataset
 from afford.label.affordances import TASK_NAMES
 from afford.models import create_model
 from afford.train import TrainConfig, train
-from afford.train.loop import _cpu_fast_path
+from afford.train.loop import _cpu_fast_path, _split_rows
 
 PLAN = {"full": 960, "quick": 320}  # views in the generated dataset (about 70 % of them train)
 ROUNDS = {"full": 3, "quick": 1}
@@ -62,11 +62,10 @@ class _JpegViews(torch.utils.data.Dataset):
 
 
 def _train_rows(dataset: Path):
-    """The views, their labels and the train rows ``afford train`` steps over (a known label of some task)."""
+    """The views, their labels and the train rows ``afford train`` steps over."""
     views = read_views(dataset, tasks=TASK_NAMES)
     labels = label_arrays(views, TASK_NAMES)
-    known_any = np.logical_or.reduce([k for _, k in labels.values()])
-    return views, labels, np.flatnonzero((views["split"].astype(str).to_numpy() == "train") & known_any)
+    return views, labels, _split_rows(views, dataset, labels)[0]
 
 
 def _rate(stamps: list[float], per_epoch: int, images: int) -> float:
@@ -79,9 +78,9 @@ def _median(runs: list[tuple[float, int]]) -> tuple[float, int]:
     return float(np.median([rate for rate, _ in runs])), runs[0][1]
 
 
-def naive_rate(dataset: Path, workers: int) -> tuple[float, int]:
+def naive_rate(dataset: Path, train_set: tuple, workers: int) -> tuple[float, int]:
     """Second-epoch training images/s of the per-item DataLoader loop, and its steps per epoch."""
-    views, labels, rows = _train_rows(dataset)
+    views, labels, rows = train_set  # from _train_rows
     data = _JpegViews(dataset, views["image"].tolist(), labels, rows)
     loader = torch.utils.data.DataLoader(data, batch_size=BATCH, shuffle=True, num_workers=workers, drop_last=True,
                                          generator=torch.Generator().manual_seed(0))  # fmt: skip
@@ -100,7 +99,7 @@ def naive_rate(dataset: Path, workers: int) -> tuple[float, int]:
     return _rate(stamps, per_epoch, BATCH * (per_epoch - 1)), per_epoch
 
 
-def afford_rate(dataset: Path, out: Path) -> tuple[float, int]:
+def afford_rate(dataset: Path, out: Path, n_train: int) -> tuple[float, int]:
     """Second-epoch training images/s of ``afford train`` itself (timed through its ``on_step`` hook)."""
     stamps: list[float] = []
     config = TrainConfig(model=MODEL, input_size=SIZE, epochs=2, batch_size=BATCH, augment="none", seed=0,
@@ -108,8 +107,7 @@ def afford_rate(dataset: Path, out: Path) -> tuple[float, int]:
     quiet = Console(file=io.StringIO())
     train(dataset, config, out, console=quiet, progress=False, on_step=lambda step: stamps.append(time.perf_counter()))
     per_epoch = len(stamps) // 2
-    n_train = len(_train_rows(dataset)[2])  # every train row once per epoch, the last batch maybe smaller
-    return _rate(stamps, per_epoch, n_train - BATCH), per_epoch
+    return _rate(stamps, per_epoch, n_train - BATCH), per_epoch  # every train row once, the last batch maybe smaller
 
 
 def run(console, quick: bool) -> None:
@@ -126,12 +124,13 @@ def run(console, quick: bool) -> None:
         t0 = time.perf_counter()
         ImageCache(dataset, size=SIZE, progress=False)
         cache_s = time.perf_counter() - t0
+        train_set = _train_rows(dataset)
         # The two paths alternate and each keeps its median: the load of a shared machine drifts.
         runs: dict[str, list[tuple[float, int]]] = {"workers": [], "ours": []}
         for r in range(ROUNDS["quick" if quick else "full"]):
-            runs["workers"].append(naive_rate(dataset, workers=cores))
-            runs["ours"].append(afford_rate(dataset, Path(tmp) / f"run{r}"))
-        naive = {cores: _median(runs["workers"]), 0: naive_rate(dataset, workers=0)}
+            runs["workers"].append(naive_rate(dataset, train_set, workers=cores))
+            runs["ours"].append(afford_rate(dataset, Path(tmp) / f"run{r}", n_train=len(train_set[2])))
+        naive = {cores: _median(runs["workers"]), 0: naive_rate(dataset, train_set, workers=0)}
         ours, steps_ours = _median(runs["ours"])
     table = Table(title=f"training from disk: {MODEL} {SIZE} px, batch {BATCH}, {n_views} generated 227 px views, "
                         f"{cores} cores",

@@ -6,7 +6,7 @@
 ``RUN`` is a (one-model) run folder trained without ``--precise-bn``. Its checkpoint's weights are
 kept; every BatchNorm's running mean and variance are recomputed with
 :func:`afford.train.precise_bn.recompute_bn_stats` from ``--batches`` batches of un-augmented training
-images (the same rows ``afford train --precise-bn`` would use), and ``OUT/`` gets ``config.json`` and
+images (:func:`~afford.train.precise_bn.calibration_rows`, as ``afford train --precise-bn``), and ``OUT/`` gets ``config.json`` and
 ``best.pt`` with the new statistics. The first BatchNorm's mean running variance is printed before
 and after. docs/training.md reports what this gave for the ``paper`` heading run on real SF. Not part
 of ``make bench`` (minutes for ``paper``).
@@ -24,7 +24,8 @@ import torch
 
 from afford.dataset.reader import ImageCache, label_arrays, read_views
 from afford.train import TrainConfig, load_checkpoint
-from afford.train.precise_bn import batchnorm_layers, recompute_bn_stats
+from afford.train.loop import _split_rows  # the rows afford train steps over
+from afford.train.precise_bn import batchnorm_layers, calibration_rows, recompute_bn_stats
 from afford.train.run import build_model, save_checkpoint
 
 
@@ -38,12 +39,8 @@ def main() -> None:
 
     config = TrainConfig.load(args.run / "config.json")
     cache = ImageCache(config.dataset, size=config.input_size, views=read_views(config.dataset, tasks=config.tasks))
-    labels = label_arrays(cache.views, config.tasks)
-    known = np.logical_or.reduce([k for _, k in labels.values()])
-    train_rows = np.flatnonzero((cache.views["split"].astype(str).to_numpy() == "train") & known)
-    order = np.random.default_rng([config.seed, 0xB7]).permutation(train_rows)  # afford.train.loop._precise_bn's rows
-    size = config.batch_size
-    chunks = [np.sort(order[k : k + size]) for k in range(0, min(len(order), args.batches * size), size)]
+    train_rows, _ = _split_rows(cache.views, config.dataset, label_arrays(cache.views, config.tasks))
+    chunks = calibration_rows(train_rows, seed=config.seed, batch_size=config.batch_size, n_batches=args.batches)
 
     ckpt = load_checkpoint(args.run / f"{args.checkpoint}.pt", config=config)
     model = build_model(config)
@@ -53,7 +50,7 @@ def main() -> None:
     print(f"first BatchNorm, mean running variance before: {float(first.running_var.mean()):.4g}")
     t0 = time.perf_counter()
     batches = (torch.from_numpy(np.array(cache.array[rows])).float().div_(255.0).contiguous(memory_format=torch.channels_last)
-               for rows in chunks)  # fmt: skip
+               for rows in map(np.sort, chunks))  # fmt: skip
     n = recompute_bn_stats(model, batches)
     print(f"after {n} batches ({time.perf_counter() - t0:.0f} s): {float(first.running_var.mean()):.4g}")
     args.out.mkdir(parents=True, exist_ok=True)

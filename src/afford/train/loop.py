@@ -51,7 +51,7 @@ from afford.dataset.reader import ImageCache, label_arrays, read_views, views_ha
 from afford.models import AffordanceModel, model_entry
 from afford.train.augment import build_augmentation
 from afford.train.config import TrainConfig
-from afford.train.precise_bn import batchnorm_layers, recompute_bn_stats
+from afford.train.precise_bn import batchnorm_layers, calibration_rows, recompute_bn_stats
 from afford.train.run import build_model, load_checkpoint, save_checkpoint
 
 
@@ -466,12 +466,9 @@ def _autocast(device: torch.device, bf16: bool):
 def _precise_bn(model, array, train_rows, config, dist, device, cuda) -> None:
     """Recompute BatchNorm statistics from ``config.precise_bn`` batches of training images; ranks average them.
 
-    The same images every time (the first rows of a permutation seeded by ``config.seed``), so a resumed
-    run recomputes exactly what an uninterrupted one does; no augmentation (evaluation sees none).
+    The same images every time (:func:`calibration_rows`), no augmentation (evaluation sees none).
     """
-    order = np.random.default_rng([config.seed, 0xB7]).permutation(train_rows)
-    size = config.batch_size
-    chunks = [order[k : k + size] for k in range(0, min(len(order), config.precise_bn * size), size)]
+    chunks = calibration_rows(train_rows, seed=config.seed, batch_size=config.batch_size, n_batches=config.precise_bn)
 
     def batches():  # every process the same number of batches (SyncBatchNorm gathers in each forward)
         for chunk in chunks:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -27,6 +28,17 @@ from torch import nn
 def batchnorm_layers(model: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
     """The model's BatchNorm layers that keep running statistics."""
     return [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.track_running_stats]
+
+
+def calibration_rows(train_rows: np.ndarray, *, seed: int, batch_size: int, n_batches: int) -> list[np.ndarray]:
+    """The rows of the (at most) ``n_batches`` batches ``--precise-bn`` recomputes from.
+
+    The first rows of a permutation of ``train_rows`` seeded by ``seed``, cut into batches of
+    ``batch_size``: the same images at every validation, so a resumed run recomputes exactly what an
+    uninterrupted one does.
+    """
+    order = np.random.default_rng([seed, 0xB7]).permutation(train_rows)
+    return [order[k : k + batch_size] for k in range(0, min(len(order), n_batches * batch_size), batch_size)]
 
 
 @torch.no_grad()
