@@ -64,6 +64,7 @@ def test_evaluate_writes_every_file_with_every_task(report, toy):
         primary = res["metrics"][res["primary_metric"]]
         assert {"model", "baseline", "difference", "beats_baseline"} <= primary.keys(), task
         assert res["n_evaluated"] > 0 and res["n_unknown"] >= 0
+        assert {"measure", "model", "labels", "collapsed"} <= res["prediction_spread"].keys(), task
     rows = _test_rows(toy)
     preds = pd.read_parquet(out / "predictions.parquet")
     assert len(preds) == len(rows) and set(preds["view_id"]) == set(rows["view_id"])
@@ -75,6 +76,7 @@ def test_evaluate_writes_every_file_with_every_task(report, toy):
         assert f"## {task} (" in text
     assert "4.77" in text and "9.2" in text and "THEIR" in text
     assert "resampled by panorama" in text
+    assert text.count("- prediction spread, ") == 2 and text.count("- predictions: ") == 5  # angle + distance; lanes + 4 binary
 
 
 def test_figures_are_150_dpi_pngs(report):

@@ -122,6 +122,46 @@ def test_a_binary_task_with_one_class_is_not_scoreable(tmp_path):
     assert compare_runs([tmp_path]).splitlines()[2].endswith("| n/a (one class) |")
 
 
+def test_a_model_that_answers_one_value_is_reported_as_collapsed(tmp_path):
+    # The paper network on real SF before its BatchNorm statistics were recomputed: 102 +- 0.5 deg
+    # for every view. The spread diagnostic must say so, and must not flag a model that varies.
+    from afford.evaluate.report import _task_section, compare_runs
+
+    rng = np.random.default_rng(0)
+    true = rng.uniform(-120, 120, 60)
+    b = fit_baseline(pd.DataFrame({"heading_angle_deg": true}), "heading_angle")
+    flat = evaluate_task("heading_angle", true, 102 + rng.normal(0, 0.5, 60), b, boot=BOOT)
+    sp = flat["prediction_spread"]
+    assert sp["collapsed"] and sp["model"] < 1.0 and sp["labels"] > 50  # circular std, degrees
+    # across the +-180 seam a constant is still one answer (a plain std would read ~180 deg)
+    assert evaluate_task("heading_angle", true, np.tile([179.8, -179.8], 30), b, boot=BOOT)["prediction_spread"]["collapsed"]
+    good = evaluate_task("heading_angle", true, true + rng.normal(0, 10, 60), b, boot=BOOT)
+    assert not good["prediction_spread"]["collapsed"]
+    assert good["prediction_spread"]["model"] == pytest.approx(good["prediction_spread"]["labels"], rel=0.2)
+
+    lanes = np.repeat([1.0, 2.0, 3.0], [20, 30, 10])
+    bl = fit_baseline(pd.DataFrame({"num_lanes": lanes}), "num_lanes")
+    two = evaluate_task("num_lanes", lanes, np.full(60, 2.0), bl, boot=BOOT)["prediction_spread"]
+    assert two == {"measure": "share of views given the most common class", "model": 1.0, "labels": 0.5,
+                   "most_common": 2, "collapsed": True}
+    assert not evaluate_task("num_lanes", lanes, lanes, bl, boot=BOOT)["prediction_spread"]["collapsed"]
+    # one-class labels are "unscoreable", not a collapse of the model
+    bb = fit_baseline(pd.DataFrame({"bike_lane": pd.array([0, 0], dtype="Int8")}), "bike_lane")
+    assert not evaluate_task("bike_lane", np.zeros(30), np.full(30, 0.1), bb, boot=BOOT)["prediction_spread"]["collapsed"]
+    dist = rng.uniform(5, 30, 60)
+    bd = Baseline("distance_to_intersection", "regression", 17.0, "train mean", 60, 7.0)
+    assert evaluate_task("distance_to_intersection", dist, np.full(60, 12.0), bd, boot=BOOT)["prediction_spread"]["collapsed"]
+
+    metrics = {"run": {"path": "r", "config": {"model": "paper"}}, "split": "test", "tasks": {"heading_angle": flat},
+               "dataset": "d", "bootstrap": {"n_resamples": 1000, "confidence": 0.95, "cluster": "none",
+                                             "threshold": 0.5, "seed": 0}}
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    assert compare_runs([tmp_path]).splitlines()[2].endswith("(collapsed) |")
+    text = "\n".join(_task_section({**flat, "n_unknown": 0}, {}))
+    assert "**predictions collapsed**" in text and "circular std (deg): model 0." in text
+    assert "collapsed" not in "\n".join(_task_section({**good, "n_unknown": 0}, {}))
+
+
 def test_majority_class_ties_go_to_the_smaller_class():
     train = pd.DataFrame({"num_lanes": pd.array([3, 2, 3, 2, 1], dtype="Int8")})
     assert fit_baseline(train, "num_lanes").value == 2.0

@@ -50,6 +50,8 @@ def register(app: typer.Typer) -> None:
             p = res["primary_metric"]
             m = res["metrics"][p]
             verdict = "beats baseline" if m["beats_baseline"] else "does NOT beat baseline"
+            if res.get("prediction_spread", {}).get("collapsed"):
+                verdict += "; predictions collapsed to one answer"
             console.print(f"{task}: {p} model {m['model']['value']:.4g} vs baseline {m['baseline']['value']:.4g} "
                           f"({verdict}, n={res['n_evaluated']})")
         console.print(f"report: {out / 'report.md'}")

@@ -472,6 +472,65 @@ def _check_pred(task: str, kind: str, pred: np.ndarray) -> None:
         raise InputError(f"predictions of {task!r} must be one of {NUM_LANES_CLASSES}")
 
 
+#: A model whose predictions spread less than this share of the labels' spread, or that gives one
+#: class to at least ``COLLAPSE_CLASS_SHARE`` of the views, is reported as collapsed.
+COLLAPSE_SPREAD_RATIO = 0.05
+COLLAPSE_CLASS_SHARE = 0.99
+
+
+def prediction_spread(kind: str, true: np.ndarray, pred: np.ndarray, threshold: float = 0.5) -> dict[str, Any]:
+    """How much the predictions vary, beside the labels, and whether the model collapsed to one answer.
+
+    A network that answers (almost) the same for every view is a constant predictor however it was
+    trained; it can at best tie the baseline. The ``paper`` network did exactly this on real SF after
+    one epoch: its BatchNorm running statistics still held their initial values, so in eval mode it
+    predicted 102 +- 0.5 deg for every view (labels: circular std 49 deg).
+
+    Parameters
+    ----------
+    kind
+        ``"angle"``, ``"regression"``, ``"ordinal"`` or ``"binary"``.
+    true, pred
+        Labels and predictions of the evaluated rows (binary: probabilities, cut at ``threshold``).
+
+    Returns
+    -------
+    dict
+        ``measure`` (what ``model`` and ``labels`` are), ``model``, ``labels`` and ``collapsed``;
+        for classes also ``most_common`` (the class the model gives most often). Angles: circular
+        standard deviation ``sqrt(-2 ln R)`` in degrees; regression: standard deviation; classes: the
+        share of views given the most common class. ``collapsed``: angle/regression spread below
+        ``COLLAPSE_SPREAD_RATIO`` of the labels'; classes: one class for at least
+        ``COLLAPSE_CLASS_SHARE`` of the views while the labels are more mixed than that.
+    """
+    true = np.asarray(true, np.float64)
+    pred = np.asarray(pred, np.float64)
+    if kind in ("angle", "regression"):
+        if kind == "angle":
+            def spread(x: np.ndarray) -> float:
+                r = min(circular_mean_deg(x)[1], 1.0)
+                return float(np.rad2deg(np.sqrt(-2.0 * np.log(r)))) if r > 0 else float("inf")
+            measure = "circular std (deg)"
+        else:
+            def spread(x: np.ndarray) -> float:
+                return float(x.std())
+            measure = "std"
+        model, labels = spread(pred), spread(true)
+        return {"measure": measure, "model": model, "labels": labels,
+                "collapsed": bool(labels > 0 and model < COLLAPSE_SPREAD_RATIO * labels)}
+    hard = pred if kind == "ordinal" else (pred >= threshold).astype(np.float64)
+
+    def top(x: np.ndarray) -> tuple[float, float]:
+        values, counts = np.unique(x, return_counts=True)
+        return float(values[counts.argmax()]), float(counts.max() / len(x))
+
+    most_common, share = top(hard)
+    share_true = top(true)[1]
+    return {"measure": "share of views given the most common class", "model": share, "labels": share_true,
+            "most_common": int(most_common),
+            "collapsed": bool(share >= COLLAPSE_CLASS_SHARE and share_true < COLLAPSE_CLASS_SHARE)}
+
+
 def task_seed(seed: int, task: str) -> np.random.SeedSequence:
     """The resampling seed of one task: independent of which other tasks are evaluated."""
     return np.random.SeedSequence([seed, TASK_NAMES.index(task)])
@@ -509,7 +568,8 @@ def evaluate_task(
         ``"view"``), ``class_balance`` or ``true_summary``, ``metrics`` (per metric:
         model / baseline / difference with ``value`` and ``ci``, ``beats_baseline``),
         ``primary_metric``, ``beats_baseline`` (on the primary metric) and, for
-        classes, ``confusion_matrix`` of model and baseline; ``unscoreable`` (a
+        classes, ``confusion_matrix`` of model and baseline; ``prediction_spread``
+        (:func:`prediction_spread`: whether the model collapsed to one answer); ``unscoreable`` (a
         reason) when a binary task's rows all hold one class.
     """
     info = BY_NAME[task]
@@ -546,6 +606,7 @@ def evaluate_task(
         "primary_metric": primary,
         "beats_baseline": metrics[primary]["beats_baseline"],
     }
+    result["prediction_spread"] = prediction_spread(info.kind, true, pred, threshold)
     if info.kind in ("ordinal", "binary"):
         classes = NUM_LANES_CLASSES if info.kind == "ordinal" else (0, 1)
         hard = pred if info.kind == "ordinal" else (pred >= threshold).astype(np.float64)

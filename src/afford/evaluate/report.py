@@ -78,6 +78,7 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
         lines.append("- class balance (true): " + ", ".join(f"{k}: {v}" for k, v in res["class_balance"].items()))
     if "unscoreable" in res:
         lines.append(f"- **not scoreable**: {res['unscoreable']} (the numbers below are shown, not claimed)")
+    lines += _spread_lines(res)
     lines += [
         "",
         "| metric | model [95% CI] | baseline [95% CI] | model - baseline [95% CI] | beats baseline |",
@@ -111,6 +112,28 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
         lines.append(f"![{Path(fig).stem}]({fig})")
     lines.append("")
     return lines
+
+
+def _spread_lines(res: dict[str, Any]) -> list[str]:
+    """The prediction-spread line of a task section, and the warning when the model collapsed."""
+    sp = res.get("prediction_spread")
+    if sp is None:  # metrics.json from before the diagnostic
+        return []
+    if "most_common" in sp:
+        text = (f"- predictions: {sp['model']:.1%} of the views get class {sp['most_common']} "
+                f"(the labels' most common class: {sp['labels']:.1%})")
+    else:
+        text = f"- prediction spread, {sp['measure']}: model {sp['model']:.3g}, labels {sp['labels']:.3g}"
+    lines = [text]
+    if sp["collapsed"]:
+        lines.append("- **predictions collapsed**: the model gives (almost) one answer to every view, so it is a "
+                     "constant predictor and can at best tie the baseline. A BatchNorm network trained for few "
+                     "steps can do this in eval mode while training fine; see `afford train --precise-bn`.")
+    return lines
+
+
+def _collapsed(res: dict[str, Any]) -> bool:
+    return bool(res.get("prediction_spread", {}).get("collapsed"))
 
 
 def _thresholds_text(metrics: dict, boot: dict) -> str:
@@ -170,6 +193,8 @@ def render_report(metrics: dict[str, Any]) -> str:
         p = res["primary_metric"]
         m = res["metrics"][p]
         verdict = f"not scoreable ({res['unscoreable']})" if "unscoreable" in res else _verdict(m)
+        if _collapsed(res):
+            verdict += "; predictions collapsed"
         lines.append(
             f"| {task} | {res['n_evaluated']} | {_metric_label(p)} | {fmt_ci(m['model'], p)} "
             f"| {fmt_ci(m['baseline'], p)} | {verdict} |"
@@ -239,10 +264,11 @@ def compare_runs(reports: list[Path]) -> str:
             p = res["primary_metric"]
             entry = res["metrics"][p]
             mark = " ✓" if entry["beats_baseline"] else ""
-            cells.append(fmt_ci(entry["model"], p) + mark)
+            cells.append(fmt_ci(entry["model"], p) + mark + (" (collapsed)" if _collapsed(res) else ""))
         report = (path if path.is_dir() else path.parent).name
         run = Path(m["run"]["path"]).name
         lines.append(f"| {report} | {run} | {m['run']['config'].get('model', '?')} | {m['split']} | " + " | ".join(cells) + " |")
     lines += ["", "✓: the 95% CI of model - baseline excludes 0 on the model's side (see each report); "
-              "n/a (one class): every evaluated view has the same label, so the split cannot score that task."]
+              "n/a (one class): every evaluated view has the same label, so the split cannot score that task; "
+              "(collapsed): the model gives (almost) one answer to every view."]
     return "\n".join(lines)
