@@ -92,7 +92,9 @@ bench_train._run_cuda(Console(width=120, record=True), 'full')
     cp -r .gpu/sfds "$work/sfds" || exit 1
     local ds=$work/sfds common="--epochs $epochs --workers $workers"
     stamp "2. paper, single-task, 227 px, paper loss"
-    afford train $ds --model paper $big --single-task --loss paper --tasks distance_to_intersection,num_lanes,heading_angle \
+    # --precise-bn: with minutes, not 50 epochs, its BatchNorm running statistics (momentum 0.99) lag the
+    # weights and eval mode collapses to one answer (measured on CPU: docs/training.md)
+    afford train $ds --model paper $big --single-task --loss paper --precise-bn 20 --tasks distance_to_intersection,num_lanes,heading_angle \
         $common --max-minutes "${PAPER_MIN:-2.5}" --out $work/runs/paper
     stamp "2. seff-alexnet, single-task, 227 px, paper loss"
     afford train $ds --model seff-alexnet $big --single-task --loss paper --tasks distance_to_intersection,num_lanes,heading_angle \
