@@ -135,6 +135,10 @@ def test_a_model_that_answers_one_value_is_reported_as_collapsed(tmp_path):
     assert sp["collapsed"] and sp["model"] < 1.0 and sp["labels"] > 50  # circular std, degrees
     # across the +-180 seam a constant is still one answer (a plain std would read ~180 deg)
     assert evaluate_task("heading_angle", true, np.tile([179.8, -179.8], 30), b, boot=BOOT)["prediction_spread"]["collapsed"]
+    # labels spread evenly round the circle (R = 0): a finite, JSON-safe spread, and a spread model is fine
+    even = np.arange(60) * 6.0 - 177.0
+    sp_even = evaluate_task("heading_angle", even, even + 3, b, boot=BOOT)["prediction_spread"]
+    assert np.isfinite(sp_even["labels"]) and not sp_even["collapsed"]
     good = evaluate_task("heading_angle", true, true + rng.normal(0, 10, 60), b, boot=BOOT)
     assert not good["prediction_spread"]["collapsed"]
     assert good["prediction_spread"]["model"] == pytest.approx(good["prediction_spread"]["labels"], rel=0.2)

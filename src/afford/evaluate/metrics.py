@@ -508,8 +508,8 @@ def prediction_spread(kind: str, true: np.ndarray, pred: np.ndarray, threshold: 
     if kind in ("angle", "regression"):
         if kind == "angle":
             def spread(x: np.ndarray) -> float:
-                r = min(circular_mean_deg(x)[1], 1.0)
-                return float(np.rad2deg(np.sqrt(-2.0 * np.log(r)))) if r > 0 else float("inf")
+                r = float(np.clip(circular_mean_deg(x)[1], 1e-12, 1.0))  # R = 0 would be infinite (not JSON)
+                return float(np.rad2deg(np.sqrt(-2.0 * np.log(r))))
             measure = "circular std (deg)"
         else:
             def spread(x: np.ndarray) -> float:
