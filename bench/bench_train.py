@@ -19,10 +19,10 @@ EPYC, Zen 1: AVX2 with 128-bit FMA units, no native bf16) channels_last gives 1.
 printed GFLOP/s show why little is left to gain: the two cores' fp32 peak is ~64 GFLOP/s (16 FLOP
 per cycle per core at the 2.0 GHz the VM reports) and eager training, run alone, already reaches
 ~38 of it; bf16 autocast there would be emulated, so the fast path leaves it off. Nor does splitting
-the cores help: two gloo DDP processes with one thread and batch 16 each trained 111.7 (NCHW) /
-142.2 (channels_last) images/s against 113.4 / 139.7 for one process with two threads (afford-net,
-two alternating rounds, measured once, not part of this table); a profile of the channels_last step
-is 58 % convolution backward, 22 % forward, 9 % BatchNorm, 2 % optimizer.
+the cores help (``bench/study_cpu_parallel.py``): two gloo DDP processes with one thread and batch 16
+each trained 103.1 (NCHW) / 117.8 (channels_last) images/s against 107.9 / 129.5 for one process
+with two threads; a profile of the channels_last step is 55 % convolution backward, 23 % forward,
+9 % BatchNorm, 3 % optimizer.
 With a GPU present the same table is measured on CUDA too (eager fp32 NCHW, bf16 + channels_last as
 ``afford train`` runs there, and that with ``torch.compile``): ``bench/gpu_session.sh`` runs it.
 

@@ -156,9 +156,7 @@ def test_a_model_that_answers_one_value_is_reported_as_collapsed(tmp_path):
     bd = Baseline("distance_to_intersection", "regression", 17.0, "train mean", 60, 7.0)
     assert evaluate_task("distance_to_intersection", dist, np.full(60, 12.0), bd, boot=BOOT)["prediction_spread"]["collapsed"]
 
-    metrics = {"run": {"path": "r", "config": {"model": "paper"}}, "split": "test", "tasks": {"heading_angle": flat},
-               "dataset": "d", "bootstrap": {"n_resamples": 1000, "confidence": 0.95, "cluster": "none",
-                                             "threshold": 0.5, "seed": 0}}
+    metrics = {"run": {"path": "r", "config": {"model": "paper"}}, "split": "test", "tasks": {"heading_angle": flat}}
     (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     assert compare_runs([tmp_path]).splitlines()[2].endswith("(collapsed) |")
     text = "\n".join(_task_section({**flat, "n_unknown": 0}, {}))

@@ -32,6 +32,7 @@ def register(app: typer.Typer) -> None:
 
         from afford.evaluate import EvaluateConfig, command_line
         from afford.evaluate import evaluate as run_evaluate
+        from afford.evaluate.metrics import predictions_collapsed
 
         config = EvaluateConfig(split=split, which=which, n_resamples=resamples, seed=seed, confidence=0.95,
                                 cluster=cluster, threshold=_parse_threshold(threshold), batch_size=batch_size, n_examples=examples,
@@ -50,7 +51,7 @@ def register(app: typer.Typer) -> None:
             p = res["primary_metric"]
             m = res["metrics"][p]
             verdict = "beats baseline" if m["beats_baseline"] else "does NOT beat baseline"
-            if res.get("prediction_spread", {}).get("collapsed"):
+            if predictions_collapsed(res):
                 verdict += "; predictions collapsed to one answer"
             console.print(f"{task}: {p} model {m['model']['value']:.4g} vs baseline {m['baseline']['value']:.4g} "
                           f"({verdict}, n={res['n_evaluated']})")

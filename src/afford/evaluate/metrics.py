@@ -506,29 +506,37 @@ def prediction_spread(kind: str, true: np.ndarray, pred: np.ndarray, threshold: 
     true = np.asarray(true, np.float64)
     pred = np.asarray(pred, np.float64)
     if kind in ("angle", "regression"):
-        if kind == "angle":
-            def spread(x: np.ndarray) -> float:
-                r = float(np.clip(circular_mean_deg(x)[1], 1e-12, 1.0))  # R = 0 would be infinite (not JSON)
-                return float(np.rad2deg(np.sqrt(-2.0 * np.log(r))))
-            measure = "circular std (deg)"
-        else:
-            def spread(x: np.ndarray) -> float:
-                return float(x.std())
-            measure = "std"
-        model, labels = spread(pred), spread(true)
-        return {"measure": measure, "model": model, "labels": labels,
+        spread = _circular_std_deg if kind == "angle" else np.std
+        model, labels = float(spread(pred)), float(spread(true))
+        return {"measure": "circular std (deg)" if kind == "angle" else "std", "model": model, "labels": labels,
                 "collapsed": bool(labels > 0 and model < COLLAPSE_SPREAD_RATIO * labels)}
-    hard = pred if kind == "ordinal" else (pred >= threshold).astype(np.float64)
-
-    def top(x: np.ndarray) -> tuple[float, float]:
-        values, counts = np.unique(x, return_counts=True)
-        return float(values[counts.argmax()]), float(counts.max() / len(x))
-
-    most_common, share = top(hard)
-    share_true = top(true)[1]
+    most_common, share = _most_common(_hard(kind, pred, threshold))
+    share_true = _most_common(true)[1]
     return {"measure": "share of views given the most common class", "model": share, "labels": share_true,
             "most_common": int(most_common),
             "collapsed": bool(share >= COLLAPSE_CLASS_SHARE and share_true < COLLAPSE_CLASS_SHARE)}
+
+
+def predictions_collapsed(result: dict[str, Any]) -> bool:
+    """Whether one task's result (from :func:`evaluate_task`, or metrics.json) says the model collapsed."""
+    return bool(result.get("prediction_spread", {}).get("collapsed"))
+
+
+def _circular_std_deg(angles_deg: np.ndarray) -> float:
+    """``sqrt(-2 ln R)`` in degrees; ``R`` is kept above 1e-12 so evenly spread angles stay finite (JSON)."""
+    r = float(np.clip(circular_mean_deg(angles_deg)[1], 1e-12, 1.0))
+    return float(np.rad2deg(np.sqrt(-2.0 * np.log(r))))
+
+
+def _most_common(x: np.ndarray) -> tuple[float, float]:
+    """The most common value of ``x`` and its share."""
+    values, counts = np.unique(x, return_counts=True)
+    return float(values[counts.argmax()]), float(counts.max() / len(x))
+
+
+def _hard(kind: str, pred: np.ndarray, threshold: float) -> np.ndarray:
+    """Class predictions: lanes as they are, binary probabilities cut at ``threshold``."""
+    return pred if kind == "ordinal" else (pred >= threshold).astype(np.float64)
 
 
 def task_seed(seed: int, task: str) -> np.random.SeedSequence:
@@ -605,12 +613,11 @@ def evaluate_task(
         "metrics": metrics,
         "primary_metric": primary,
         "beats_baseline": metrics[primary]["beats_baseline"],
+        "prediction_spread": prediction_spread(info.kind, true, pred, threshold),
     }
-    result["prediction_spread"] = prediction_spread(info.kind, true, pred, threshold)
     if info.kind in ("ordinal", "binary"):
         classes = NUM_LANES_CLASSES if info.kind == "ordinal" else (0, 1)
-        hard = pred if info.kind == "ordinal" else (pred >= threshold).astype(np.float64)
-        base_hard = base_pred if info.kind == "ordinal" else (base_pred >= threshold).astype(np.float64)
+        hard, base_hard = _hard(info.kind, pred, threshold), _hard(info.kind, base_pred, threshold)
         result["class_balance"] = {str(c): int((true == c).sum()) for c in classes}
         if info.kind == "binary" and len(np.unique(true)) == 1:
             # Balanced accuracy is then the recall of that one class: 1.0 for the majority baseline

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from afford._errors import DataNotFoundError, InputError
-from afford.evaluate.metrics import METRICS, PRIMARY_METRIC
+from afford.evaluate.metrics import METRICS, PRIMARY_METRIC, predictions_collapsed
 from afford.label.affordances import BY_NAME, TASK_NAMES
 
 #: Published numbers for context only: THEIR models on THEIR San Francisco data (not comparable to ours).
@@ -132,10 +132,6 @@ def _spread_lines(res: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _collapsed(res: dict[str, Any]) -> bool:
-    return bool(res.get("prediction_spread", {}).get("collapsed"))
-
-
 def _thresholds_text(metrics: dict, boot: dict) -> str:
     th = metrics.get("thresholds")
     if not th or boot.get("threshold") != "val":
@@ -193,7 +189,7 @@ def render_report(metrics: dict[str, Any]) -> str:
         p = res["primary_metric"]
         m = res["metrics"][p]
         verdict = f"not scoreable ({res['unscoreable']})" if "unscoreable" in res else _verdict(m)
-        if _collapsed(res):
+        if predictions_collapsed(res):
             verdict += "; predictions collapsed"
         lines.append(
             f"| {task} | {res['n_evaluated']} | {_metric_label(p)} | {fmt_ci(m['model'], p)} "
@@ -264,7 +260,7 @@ def compare_runs(reports: list[Path]) -> str:
             p = res["primary_metric"]
             entry = res["metrics"][p]
             mark = " ✓" if entry["beats_baseline"] else ""
-            cells.append(fmt_ci(entry["model"], p) + mark + (" (collapsed)" if _collapsed(res) else ""))
+            cells.append(fmt_ci(entry["model"], p) + mark + (" (collapsed)" if predictions_collapsed(res) else ""))
         report = (path if path.is_dir() else path.parent).name
         run = Path(m["run"]["path"]).name
         lines.append(f"| {report} | {run} | {m['run']['config'].get('model', '?')} | {m['split']} | " + " | ".join(cells) + " |")
