@@ -361,6 +361,9 @@ def test_best_threshold_maximises_balanced_accuracy():
     assert bal(t) > bal(0.5) + 0.3  # 0.5 predicts no positive at all here
     assert best_threshold(np.zeros(5), np.linspace(0, 1, 5)) == 0.5  # one class: nothing to tune
     assert best_threshold(np.array([0, 0, 1, 1.0]), np.array([0.1, 0.2, 0.8, 0.9])) == 0.5  # ties -> nearest 0.5
+    # saturated probabilities (float32 sigmoid reaches exactly 1.0): "never 1" must stay never 1
+    anti_true, anti_proba = np.array([1, 1, 0, 0.0]), np.array([0.0, 0.0, 1.0, 1.0])
+    assert not (anti_proba >= best_threshold(anti_true, anti_proba)).any()
 
 
 def test_threshold_val_is_tuned_on_val_and_applied_to_test(tmp_path, run_dir, toy, capsys):
@@ -386,6 +389,15 @@ def test_threshold_val_is_tuned_on_val_and_applied_to_test(tmp_path, run_dir, to
     assert not (out / ".partial-val").exists()
     with pytest.raises(InputError, match="val split"):
         evaluate(run_dir, toy, out=tmp_path / "bad", config=EvaluateConfig(split="val", threshold="val"))
+    # the same dataset named another way, or another build of the same panoramas, is refused too
+    twin = tmp_path / "twin"
+    twin.mkdir()
+    (twin / "images").symlink_to(toy / "images")
+    (twin / "views.parquet").symlink_to(toy / "views.parquet")
+    for base in (toy.resolve(), twin):
+        with pytest.raises(InputError, match=r"would tune on \d+ panoramas of the evaluated split 'val'"):
+            evaluate(run_dir, toy, out=tmp_path / "bad", baseline_dataset=base,
+                     config=EvaluateConfig(split="val", threshold="val"))
     assert main(["evaluate", str(run_dir), "--dataset", str(toy), "--out", str(tmp_path / "c"), "--threshold",
                  "often", "--no-figures"]) == 2
     assert "--threshold must be" in capsys.readouterr().err

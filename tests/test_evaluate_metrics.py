@@ -117,6 +117,12 @@ def test_a_binary_task_with_one_class_is_not_scoreable(tmp_path):
     assert res["metrics"]["balanced_accuracy"]["model"]["value"] == pytest.approx(1.0)
     assert res["unscoreable"].startswith("every evaluated view is class 0")
     assert "unscoreable" not in evaluate_task("bike_lane", np.tile([0, 1], 15), np.full(30, 0.1), b, boot=BOOT)
+    # nothing in metrics.json claims a verdict (b predicts 1, so its balanced accuracy here is 0)
+    one = fit_baseline(pd.DataFrame({"bike_lane": pd.array([1, 1, 0], dtype="Int8")}), "bike_lane")
+    res1 = evaluate_task("bike_lane", np.zeros(30), np.full(30, 0.1), one, boot=BOOT)
+    assert res1["metrics"]["balanced_accuracy"]["baseline"]["value"] == 0.0
+    assert not res1["beats_baseline"]
+    assert not any(m["beats_baseline"] or m["worse_than_baseline"] for m in res1["metrics"].values())
     metrics = {"run": {"path": "r", "config": {"model": "m"}}, "split": "test", "tasks": {"bike_lane": res}}
     (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     assert compare_runs([tmp_path]).splitlines()[2].endswith("| n/a (one class) |")
@@ -163,10 +169,64 @@ def test_a_model_that_answers_one_value_is_reported_as_collapsed(tmp_path):
     assert "**predictions collapsed**" in text and "circular std (deg): model 0." in text
     assert "collapsed" not in "\n".join(_task_section({**good, "n_unknown": 0}, {}))
 
+    # binary: a rare class that ranks well but never reaches 0.5 is a threshold problem, not a
+    # collapse (wrong way on SF); probabilities that barely vary are a collapse at any threshold
+    y = (rng.random(200) < 0.1).astype(float)
+    bw = fit_baseline(pd.DataFrame({"wrong_way": pd.array(y.astype(int), dtype="Int8")}), "wrong_way")
+    ranks = evaluate_task("wrong_way", y, np.clip(0.05 + 0.3 * y + rng.normal(0, 0.03, 200), 0, 1), bw, boot=BOOT)
+    sp = ranks["prediction_spread"]
+    assert sp["one_class_at_threshold"] and not sp["collapsed"] and ranks["metrics"]["roc_auc"]["model"]["value"] > 0.95
+    text = "\n".join(_task_section({**ranks, "n_unknown": 0}, {}))
+    assert "a threshold problem, not a collapse" in text and "**predictions collapsed**" not in text
+    flat_b = evaluate_task("wrong_way", y, 0.3 + rng.normal(0, 1e-4, 200), bw, boot=BOOT)["prediction_spread"]
+    assert flat_b["collapsed"] and flat_b["probability_std"] < 0.05 * flat_b["labels_std"]
+
 
 def test_majority_class_ties_go_to_the_smaller_class():
     train = pd.DataFrame({"num_lanes": pd.array([3, 2, 3, 2, 1], dtype="Int8")})
     assert fit_baseline(train, "num_lanes").value == 2.0
+    assert fit_baseline(pd.DataFrame({"wrong_way": pd.array([1, 0], dtype="Int8")}), "wrong_way").value == 0.0
+
+
+def test_lanes_baseline_is_the_median_for_mae_and_the_majority_for_accuracy():
+    # The demo's train counts: 1 lane is the most common class, yet 2 lanes has the lower MAE. A
+    # constant "2" model must not beat the baseline on MAE; the accuracies score the majority class.
+    train = pd.DataFrame({"num_lanes": np.repeat([1.0, 2.0, 3.0], [1488, 1428, 396])})
+    b = fit_baseline(train, "num_lanes")
+    assert (b.value, b.class_value, b.description) == (2.0, 1.0, "train median class")
+    y = train["num_lanes"].to_numpy()
+    assert np.abs(y - b.value).mean() < np.abs(y - b.class_value).mean()
+    true = np.repeat([1.0, 2.0, 3.0], [39, 46, 19])
+    res = evaluate_task("num_lanes", true, np.full(len(true), 2.0), b, boot=BOOT)
+    mae = res["metrics"]["mae_lanes"]
+    assert mae["model"]["value"] == mae["baseline"]["value"] and not res["beats_baseline"]
+    assert res["metrics"]["accuracy"]["baseline"]["value"] == pytest.approx(39 / 104)  # all "1"
+    assert res["confusion_matrix"]["baseline"] == [[39, 0, 0], [46, 0, 0], [19, 0, 0]]
+    two = fit_baseline(pd.DataFrame({"num_lanes": np.repeat([1.0, 2.0, 3.0], [2, 5, 1])}), "num_lanes")
+    assert (two.value, two.class_value, two.description) == (2.0, 2.0, "train median = majority class")
+    from afford.evaluate.report import _task_section
+
+    text = "\n".join(_task_section({**res, "n_unknown": 0}, {}))
+    assert "train median class = 2 lanes" in text and "accuracies score the majority class 1" in text
+
+
+def test_too_few_panoramas_give_no_interval_and_no_verdict():
+    # One panorama: every resample equals the point estimate, a zero-width "interval".
+    b = Baseline("heading_angle", "angle", 0.0, "train circular mean", 10, 0.5)
+    true = np.linspace(-40, 40, 27)
+    for k in (1, 2, 9):
+        groups = np.arange(27) % k
+        res = evaluate_task("heading_angle", true, true * 0.1, b, groups=groups, boot=BOOT)
+        assert res["n_clusters"] == k and "no_interval" in res and not res["beats_baseline"]
+        assert res["metrics"]["mae_deg"]["difference"]["ci"] is None
+        assert res["metrics"]["mae_deg"]["model"]["value"] == pytest.approx(np.abs(true * 0.9).mean())
+    res = evaluate_task("heading_angle", true, true * 0.1, b, groups=np.arange(27) % 10, boot=BOOT)
+    assert "no_interval" not in res and res["beats_baseline"]
+    from afford.evaluate.report import _task_section
+
+    few = evaluate_task("heading_angle", true, true * 0.1, b, groups=np.zeros(27), boot=BOOT)
+    text = "\n".join(_task_section({**few, "n_unknown": 0}, {}))
+    assert "**too few to judge**: only 1 resampling units" in text and "| undefined |" in text
 
 
 def test_num_lanes_mae_accuracy_balanced_confusion():
@@ -283,6 +343,8 @@ def test_bad_inputs_raise_one_clear_error():
         BootstrapConfig(n_resamples=100)
     with pytest.raises(InputError, match="cluster must be"):
         BootstrapConfig(cluster="maybe")
+    with pytest.raises(InputError, match="seed must be a non-negative integer"):
+        BootstrapConfig(seed=-1)
     with pytest.raises(InputError, match="must be probabilities"):
         evaluate_task("wrong_way", np.array([0, 1]), np.array([0.5, 1.5]), b, boot=BOOT)
     with pytest.raises(InputError, match="not finite"):

@@ -105,6 +105,7 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
 def _print_summary(metrics: dict, console) -> None:
     from rich.table import Table
 
+    from afford.evaluate.metrics import predictions_collapsed
     from afford.evaluate.report import fmt_ci, fmt_value
 
     table = Table(title="afford-net on held-out Helsinki blocks (rendered views), test split")
@@ -117,6 +118,8 @@ def _print_summary(metrics: dict, console) -> None:
         name = res["primary_metric"]
         m = res["metrics"][name]
         verdict = "n/a (one class)" if "unscoreable" in res else "yes" if m["beats_baseline"] else "NO"
+        if predictions_collapsed(res):
+            verdict += " (collapsed)"
         table.add_row(task, name, fmt_ci(m["model"], name), fmt_value(m["baseline"]["value"], name),
                       verdict, str(res["n_evaluated"]))
     console.print(table)

@@ -241,9 +241,9 @@ def _predict_split(
 def best_threshold(true: np.ndarray, proba: np.ndarray) -> float:
     """The probability threshold that maximises balanced accuracy of ``proba >= t`` against 0/1 ``true``.
 
-    Candidates are the midpoints between consecutive distinct probabilities, just below the lowest,
-    and "never 1"; among equally good ones, the one closest to 0.5. Returns 0.5 when ``true`` holds a
-    single class.
+    Candidates are the midpoints between consecutive distinct probabilities, just below the lowest
+    (at least 0), and "never 1" (the float just above 1); among equally good ones, the one closest to
+    0.5. Returns 0.5 when ``true`` holds a single class.
     """
     true = np.asarray(true, np.float64) == 1
     proba = np.asarray(proba, np.float64)
@@ -261,7 +261,25 @@ def best_threshold(true: np.ndarray, proba: np.ndarray) -> float:
     cand = np.r_[np.inf, cand]
     best = np.flatnonzero(np.isclose(bal, bal.max(), rtol=0, atol=1e-12))
     choice = cand[best[np.argmin(np.abs(np.clip(cand[best], 0, 1) - 0.5))]]
-    return float(np.clip(choice, 1e-6, 1.0 - 1e-6))
+    # Kept within [0, the next float above 1] so that "every view 1" and "never 1" stay exactly that
+    # for probabilities that saturate at 0.0 or 1.0 (float32 sigmoid of a logit above ~17 is 1.0).
+    return float(np.clip(choice, 0.0, np.nextafter(1.0, 2.0)))
+
+
+def _refuse_tuning_on_evaluated(base_views: pd.DataFrame, rows: pd.DataFrame, base_src: Path, split: str) -> None:
+    """Raise :class:`InputError` when the val views thresholds would be tuned on share panoramas with
+    the evaluated views (the same dataset named two ways, a link, or another build of the same panoramas)."""
+    if "split" not in base_views.columns:
+        return
+    val = base_views[(base_views["split"] == "val") & (base_views["status"] == "ok")]
+    key = "pano_id" if "pano_id" in val.columns and "pano_id" in rows.columns else "view_id"
+    shared = set(val[key].astype(str)) & set(rows[key].astype(str))
+    if shared:
+        raise InputError(
+            f"--threshold val would tune on {len(shared)} {'panoramas' if key == 'pano_id' else 'views'} of the "
+            f"evaluated split {split!r} (the val split here holds them): evaluate another split, or give a fixed threshold",
+            path=base_src,
+        )
 
 
 def _tune_thresholds(
@@ -542,8 +560,8 @@ def evaluate(
             "no 'train' views to fit the trivial baselines on; pass --baseline-dataset with the training dataset",
             path=base_src,
         )
-    if config.threshold == "val" and base_src == dataset and config.split == "val":
-        raise InputError("--threshold val tunes on the val split: evaluate another split, or give a fixed threshold")
+    if config.threshold == "val":
+        _refuse_tuning_on_evaluated(base_views, rows, base_src, config.split)
     human_df = read_human(human) if human is not None else None
     run = loaded if loaded is not None else load_run(run_dir, which=config.which)
     tasks = tuple(t for t in TASK_NAMES if t in run.tasks)

@@ -10,9 +10,9 @@ all come from the same code and, for the difference, the same resampled rows.
 
 The baselines are the trivial predictors a model must beat, fitted on the
 TRAIN split only: the circular mean of the heading angle, the mean distance to
-the intersection, and the majority class for the number of lanes and for every
-binary affordance (so the baseline's balanced accuracy is 0.5 and its ROC AUC
-0.5). Units: heading angle degrees in (-180, 180], distance metres, lanes 1..3.
+the intersection, for the number of lanes the median class (its MAE; the majority
+class for its accuracies), and the majority class for every binary affordance (so
+the baseline's balanced accuracy is 0.5 and its ROC AUC 0.5). Units: heading angle degrees in (-180, 180], distance metres, lanes 1..3.
 
 Hand-written rather than scikit-learn (not a dependency here) because every
 metric must take bootstrap weights vectorized over thousands of resamples,
@@ -40,6 +40,10 @@ HEADING_TOLERANCES_DEG: tuple[float, ...] = (5.0, 10.0, 22.5)
 DISTANCE_TOLERANCES_M: tuple[float, ...] = (5.0,)
 #: Below this share of resamples where a metric is defined, no CI is reported.
 _MIN_DEFINED_SHARE = 0.5
+#: With fewer resampling units (panoramas, or views without panorama ids) than this, no CI and no
+#: verdict: one unit gives every resample the point estimate (a zero-width "interval"), two give
+#: three distinct resamples.
+MIN_RESAMPLING_UNITS = 10
 #: Bootstrap weights are built in chunks of at most this many cells (B_chunk * n).
 _CHUNK_CELLS = 4_000_000
 
@@ -70,6 +74,8 @@ class BootstrapConfig:
     def __post_init__(self) -> None:
         if self.n_resamples < 1000:
             raise InputError(f"n_resamples must be >= 1000 for a 95% percentile CI, got {self.n_resamples}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise InputError(f"seed must be a non-negative integer, got {self.seed!r}")
         if not 0.5 < self.confidence < 1.0:
             raise InputError(f"confidence must be in (0.5, 1), got {self.confidence}")
         if self.cluster not in ("auto", "pano", "none"):
@@ -281,10 +287,12 @@ def _binary_scorer(true: np.ndarray, proba: np.ndarray, threshold: float) -> Sco
 class Baseline:
     """The trivial predictor of one task, fitted on the train split.
 
-    ``value`` is in label units: degrees (circular mean), metres (mean), or the
-    majority class (1..3 lanes, 0/1). ``spread`` is the mean resultant length for
-    the heading angle, the standard deviation for distance, the majority share
-    for classes.
+    ``value`` is the constant scored by the task's primary metric, in label units: degrees
+    (circular mean), metres (mean), the median class for lanes (their MAE is minimised by the
+    median, not the mode), the majority class 0/1 for binary tasks. ``class_value`` (lanes only) is
+    the majority class, the constant scored by the accuracy metrics and the confusion matrix.
+    ``spread`` is the mean resultant length for the heading angle, the standard deviation for
+    distance, the majority share for classes.
     """
 
     task: str
@@ -293,10 +301,15 @@ class Baseline:
     description: str
     n_train: int
     spread: float
+    class_value: float | None = None
 
     def predict(self, n: int) -> np.ndarray:
         """The baseline's prediction for ``n`` views (a probability 0/1 for binary tasks)."""
         return np.full(n, self.value, dtype=np.float64)
+
+    def predict_class(self, n: int) -> np.ndarray:
+        """The constant class the accuracy metrics score (lanes: the majority; otherwise :meth:`predict`)."""
+        return np.full(n, self.value if self.class_value is None else self.class_value, dtype=np.float64)
 
 
 def task_rows(df: pd.DataFrame, task: str) -> tuple[np.ndarray, int, int]:
@@ -340,7 +353,16 @@ def fit_baseline(train: pd.DataFrame, task: str) -> Baseline:
     classes = NUM_LANES_CLASSES if info.kind == "ordinal" else (0, 1)
     counts = np.array([(y == c).sum() for c in classes])
     best = int(np.argmax(counts))  # ties: the smaller class
-    return Baseline(task, info.kind, float(classes[best]), "train majority class", len(y), float(counts[best] / len(y)))
+    majority, share = float(classes[best]), float(counts[best] / len(y))
+    if info.kind == "binary":
+        return Baseline(task, info.kind, majority, "train majority class", len(y), share)
+    # Lanes are scored by MAE, which the median minimises, not the mode: with train counts 45 / 43 /
+    # 12 % the majority (1) scores 0.67 on train, the median class (2) 0.57. Ties: the majority.
+    cost = np.array([np.abs(y - c).sum() for c in classes])
+    tied = np.flatnonzero(np.isclose(cost, cost.min()))
+    median = float(classes[tied[np.argmax(counts[tied])]])
+    description = "train median class" if median != majority else "train median = majority class"
+    return Baseline(task, info.kind, median, description, len(y), share, class_value=majority)
 
 
 # --------------------------------------------------------------------------- bootstrap
@@ -405,19 +427,21 @@ def compare(
     Both scorers see the same resampled rows in every resample (paired bootstrap).
     ``beats_baseline`` is true only when the CI of the difference excludes 0 on
     the side where the model is better; ``worse_than_baseline`` when it excludes
-    0 on the other side.
+    0 on the other side. With fewer than :data:`MIN_RESAMPLING_UNITS` resampling
+    units there are no CIs, so neither is claimed.
     """
     ones = np.ones((1, n))
     point_m, point_b = model(ones), baseline(ones)
     samples: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {k: [] for k in point_m}
-    for W in bootstrap_weights(n, groups=groups, n_resamples=boot.n_resamples, seed=seed):
+    too_few = _group_index(groups, n)[1] < MIN_RESAMPLING_UNITS
+    for W in [] if too_few else bootstrap_weights(n, groups=groups, n_resamples=boot.n_resamples, seed=seed):
         sm, sb = model(W), baseline(W)
         for k in samples:
             samples[k].append((sm[k], sb[k]))
     out: dict[str, dict[str, Any]] = {}
     for k, parts in samples.items():
-        m = np.concatenate([p[0] for p in parts])
-        b = np.concatenate([p[1] for p in parts])
+        m = np.concatenate([p[0] for p in parts]) if parts else np.full(1, np.nan)
+        b = np.concatenate([p[1] for p in parts]) if parts else np.full(1, np.nan)
         d = m - b
         info = METRICS[k]
         ci_d = _interval(d, boot.confidence)
@@ -500,8 +524,11 @@ def prediction_spread(kind: str, true: np.ndarray, pred: np.ndarray, threshold: 
         for classes also ``most_common`` (the class the model gives most often). Angles: circular
         standard deviation ``sqrt(-2 ln R)`` in degrees; regression: standard deviation; classes: the
         share of views given the most common class. ``collapsed``: angle/regression spread below
-        ``COLLAPSE_SPREAD_RATIO`` of the labels'; classes: one class for at least
-        ``COLLAPSE_CLASS_SHARE`` of the views while the labels are more mixed than that.
+        ``COLLAPSE_SPREAD_RATIO`` of the labels'; lanes: one class for at least
+        ``COLLAPSE_CLASS_SHARE`` of the views while the labels are more mixed than that; binary: the
+        standard deviation of the probabilities (``probability_std``) below ``COLLAPSE_SPREAD_RATIO``
+        of the 0/1 labels' (``labels_std``), whatever the threshold; ``one_class_at_threshold`` says
+        whether the threshold gives one class to at least ``COLLAPSE_CLASS_SHARE`` of the views.
     """
     true = np.asarray(true, np.float64)
     pred = np.asarray(pred, np.float64)
@@ -512,9 +539,18 @@ def prediction_spread(kind: str, true: np.ndarray, pred: np.ndarray, threshold: 
                 "collapsed": bool(labels > 0 and model < COLLAPSE_SPREAD_RATIO * labels)}
     most_common, share = _most_common(_hard(kind, pred, threshold))
     share_true = _most_common(true)[1]
-    return {"measure": "share of views given the most common class", "model": share, "labels": share_true,
-            "most_common": int(most_common),
-            "collapsed": bool(share >= COLLAPSE_CLASS_SHARE and share_true < COLLAPSE_CLASS_SHARE)}
+    one_class = bool(share >= COLLAPSE_CLASS_SHARE and share_true < COLLAPSE_CLASS_SHARE)
+    out = {"measure": "share of views given the most common class", "model": share, "labels": share_true,
+           "most_common": int(most_common), "collapsed": one_class}
+    if kind == "binary":
+        # A rare class whose probabilities never reach the threshold gives one hard class too, yet
+        # may rank the views well (high ROC AUC): that is the threshold's fault, not a collapse. So a
+        # binary head collapsed only when its probabilities themselves barely vary.
+        p_std, y_std = float(np.std(pred)), float(np.std(true))
+        out.update(probability_std=p_std, labels_std=y_std,
+                   collapsed=bool(y_std > 0 and p_std < COLLAPSE_SPREAD_RATIO * y_std),
+                   one_class_at_threshold=one_class)
+    return out
 
 
 def predictions_collapsed(result: dict[str, Any]) -> bool:
@@ -578,7 +614,9 @@ def evaluate_task(
         ``primary_metric``, ``beats_baseline`` (on the primary metric) and, for
         classes, ``confusion_matrix`` of model and baseline; ``prediction_spread``
         (:func:`prediction_spread`: whether the model collapsed to one answer); ``unscoreable`` (a
-        reason) when a binary task's rows all hold one class.
+        reason) when a binary task's rows all hold one class (then nothing claims to beat or lose
+        to the baseline); ``no_interval`` (a reason) with fewer than
+        :data:`MIN_RESAMPLING_UNITS` resampling units.
     """
     info = BY_NAME[task]
     true = np.asarray(true, np.float64)
@@ -592,10 +630,14 @@ def evaluate_task(
     use_groups = groups if (groups is not None and boot.cluster != "none") else None
     if boot.cluster == "pano" and groups is None:
         raise InputError("cluster bootstrap by panorama needs a pano_id per view")
-    base_pred = baseline.predict(n)
+    base_pred, base_class = baseline.predict(n), baseline.predict_class(n)
+    base_score = _scorer(info.kind, true, base_pred, threshold)
+    if info.kind == "ordinal":  # MAE of the median class, accuracies of the majority class
+        mae_score, class_score = base_score, _scorer(info.kind, true, base_class, threshold)
+        base_score = lambda W: {**class_score(W), "mae_lanes": mae_score(W)["mae_lanes"]}  # noqa: E731
     metrics = compare(
         _scorer(info.kind, true, pred, threshold),
-        _scorer(info.kind, true, base_pred, threshold),
+        base_score,
         n,
         groups=use_groups,
         boot=boot,
@@ -615,14 +657,21 @@ def evaluate_task(
         "beats_baseline": metrics[primary]["beats_baseline"],
         "prediction_spread": prediction_spread(info.kind, true, pred, threshold),
     }
+    if result["n_clusters"] < MIN_RESAMPLING_UNITS:
+        result["no_interval"] = (f"only {result['n_clusters']} resampling units "
+                                 f"({'panoramas' if use_groups is not None else 'views'}; at least "
+                                 f"{MIN_RESAMPLING_UNITS} needed): no confidence interval, no verdict")
     if info.kind in ("ordinal", "binary"):
         classes = NUM_LANES_CLASSES if info.kind == "ordinal" else (0, 1)
-        hard, base_hard = _hard(info.kind, pred, threshold), _hard(info.kind, base_pred, threshold)
+        hard, base_hard = _hard(info.kind, pred, threshold), _hard(info.kind, base_class, threshold)
         result["class_balance"] = {str(c): int((true == c).sum()) for c in classes}
         if info.kind == "binary" and len(np.unique(true)) == 1:
             # Balanced accuracy is then the recall of that one class: 1.0 for the majority baseline
             # and for any model that never says otherwise. Such a number scores nothing.
             result["unscoreable"] = f"every evaluated view is class {int(true[0])}: the split cannot score this task"
+            result["beats_baseline"] = False
+            for entry in metrics.values():
+                entry["beats_baseline"] = entry["worse_than_baseline"] = False
         result["confusion_matrix"] = {
             "classes": list(classes),
             "model": confusion_matrix(true, hard, classes),

@@ -72,12 +72,16 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
         + (f"; not applicable (no intersection ahead): {res['n_not_applicable']}" if res.get("n_not_applicable") else ""),
         f"- baseline: {base['description']} = {base['value']:.4g}{unit} (from {base['n_train']} train views; "
         + {"angle": "mean resultant length R = {:.3f}", "regression": "train std {:.3g}" + unit}.get(
-            base["kind"], "majority share {:.3f}").format(base["spread"]) + ")",
+            base["kind"], "majority share {:.3f}").format(base["spread"]) + ")"
+        + (f"; accuracies score the majority class {base['class_value']:.4g}"
+           if base.get("class_value") not in (None, base["value"]) else ""),
     ]
     if "class_balance" in res:
         lines.append("- class balance (true): " + ", ".join(f"{k}: {v}" for k, v in res["class_balance"].items()))
     if "unscoreable" in res:
         lines.append(f"- **not scoreable**: {res['unscoreable']} (the numbers below are shown, not claimed)")
+    if "no_interval" in res:
+        lines.append(f"- **too few to judge**: {res['no_interval']}")
     lines += _spread_lines(res)
     lines += [
         "",
@@ -129,6 +133,10 @@ def _spread_lines(res: dict[str, Any]) -> list[str]:
         lines.append("- **predictions collapsed**: the model gives (almost) one answer to every view, so it is a "
                      "constant predictor and can at best tie the baseline. A BatchNorm network trained for few "
                      "steps can do this in eval mode while training fine; see `afford train --precise-bn`.")
+    elif sp.get("one_class_at_threshold"):
+        lines.append(f"- the threshold gives (almost) every view one class, but the probabilities vary (std "
+                     f"{sp['probability_std']:.3g}, labels {sp['labels_std']:.3g}; see ROC AUC): a threshold "
+                     "problem, not a collapse; `afford evaluate --threshold val` tunes it on the val split.")
     return lines
 
 
@@ -163,7 +171,8 @@ def render_report(metrics: dict[str, Any]) -> str:
         + (f"; BatchNorm statistics recomputed from {run['config']['precise_bn']} training batches before each "
            "validation (`--precise-bn`)" if run["config"].get("precise_bn") else ""),
         f"- dataset: views.parquet sha256 {ds['views_sha256'][:12]}, {ds['n_split']} views in split "
-        f"`{metrics['split']}`" + (f" from {ds['n_panoramas']} panoramas" if ds.get("n_panoramas") else ""),
+        f"`{metrics['split']}`" + (f", {ds['n_split_labelled']} of them labelled" if "n_split_labelled" in ds else "")
+        + (f" (from {ds['n_panoramas']} panoramas)" if ds.get("n_panoramas") else ""),
         f"- baselines fitted on the train split of `{metrics['baseline_dataset']}` ({metrics['n_baseline_train']} views)",
         f"- confidence intervals: {boot['confidence']:.0%} percentile bootstrap, {boot['n_resamples']} resamples, "
         f"seed {boot['seed']}, resampled {cluster}; the difference model - baseline is paired (same resampled "
