@@ -296,7 +296,9 @@ def test_predictions_line_up_with_their_views(report, run_dir, toy):
     images = np.stack([decode_image(toy / rows.loc[v, "image"]) for v in picked])
     direct = load_run(run_dir).predict(images)
     for task in TASK_NAMES:
-        np.testing.assert_allclose(preds.loc[picked, f"{task}_pred"].to_numpy(), direct[task], atol=1e-5, err_msg=task)
+        # float32 through other batch sizes: a few ulps (1.5e-5 of 15.36 deg has been seen)
+        np.testing.assert_allclose(preds.loc[picked, f"{task}_pred"].to_numpy(), direct[task], rtol=1e-5, atol=1e-5,
+                                   err_msg=task)
 
 
 def test_cli_evaluate_records_a_command_that_reproduces_it(tmp_path, run_dir, toy, capsys):

@@ -218,7 +218,8 @@ def _ddp_worker(rank, world, port, dataset, out, cfg_dict, result_dir):
                       LOCAL_RANK=str(rank))  # fmt: skip
     torch.set_num_threads(1)
     result = train(dataset, TrainConfig.from_dict(cfg_dict), out, progress=False)
-    torch.save(result.model.state_dict(), result_dir / f"rank{rank}.pt")
+    if result.model is not None:  # a --single-task run returns no single model
+        torch.save(result.model.state_dict(), result_dir / f"rank{rank}.pt")
 
 
 def _free_port() -> int:
@@ -472,3 +473,156 @@ def test_init_from_fine_tunes_from_another_runs_weights(tmp_path):
     wrong = TrainConfig(**{**tuned.to_dict(), "tasks": ("heading_angle",), "dataset": "", "dataset_hash": ""})
     with pytest.raises(InputError, match="checkpoint is for tasks"):
         train(data, wrong, tmp_path / "bad", progress=False)
+
+
+# ----------------------------------------------------------------------------- review fixes
+
+
+def test_ddp_masked_tasks_weigh_every_known_label_equally(tmp_path):
+    """With labels unknown on some rows (distance, lanes), the two processes' means must combine into the
+    global batch's mean over its known rows: the DDP run then matches one process on the same batches."""
+    ds = make_toy_dataset(tmp_path / "toy", 48, seed=8, size=32)
+    views = pd.read_parquet(ds / "views.parquet")
+    train_ok = views.index[(views["split"] == "train") & (views["status"] == "ok")]
+    if len(train_ok) % 2:
+        views.loc[train_ok[0], "split"] = "test"
+        views.to_parquet(ds / "views.parquet")
+    known = views.loc[views["split"] == "train", "distance_to_intersection_m"].notna()
+    assert 0 < known.mean() < 1  # the masked case this test is about
+    cfg = _cfg(model="test-tiny-nobn", tasks=("heading_angle", "distance_to_intersection", "num_lanes"),
+               augment="none", epochs=2, batch_size=8, precision="fp32")  # fmt: skip
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
+                                nprocs=2, join=True)  # fmt: skip
+    r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    single = train(ds, cfg, tmp_path / "single", progress=False).model.state_dict()
+    for k in single:
+        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
+
+
+def test_ddp_single_task_run_and_shared_batchnorm_statistics(tmp_path):
+    """torchrun with --single-task: only rank 0 writes the parent folder (the other rank used to find it
+    taken); without SyncBatchNorm (CPU) every process ends with rank 0's BatchNorm statistics."""
+    ds = make_toy_dataset(tmp_path / "toy", 48, seed=8, size=32)
+    cfg = _cfg(model="test-tiny-slowbn", tasks=("heading_angle", "wrong_way"), single_task=True, augment="none",
+               epochs=1, batch_size=8, precision="fp32")  # fmt: skip
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
+                                nprocs=2, join=True)  # fmt: skip
+    assert load_run(tmp_path / "ddp").tasks == ("heading_angle", "wrong_way")
+    assert all(load_checkpoint(tmp_path / "ddp" / t / "last.pt")["epoch"] == 1 for t in cfg.tasks)
+    multi = dataclasses.replace(cfg, single_task=False)
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "mt", multi.to_dict(), tmp_path),
+                                nprocs=2, join=True)  # fmt: skip
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
+    assert _same(r0, r1)  # weights and running statistics: the model validated is the model saved
+    assert _same(r0, _weights(tmp_path / "mt" / "last.pt"))
+
+
+def test_precise_bn_never_forms_a_one_row_batch():
+    from afford.train.precise_bn import calibration_rows
+
+    chunks = calibration_rows(np.arange(39), seed=0, batch_size=19, n_batches=10)
+    assert [len(c) for c in chunks] == [19, 20] and sorted(np.concatenate(chunks)) == list(range(39))
+    assert [len(c) for c in calibration_rows(np.arange(40), seed=0, batch_size=19, n_batches=10)] == [19, 19, 2]
+    assert [len(c) for c in calibration_rows(np.arange(1), seed=0, batch_size=8, n_batches=2)] == [1]
+
+
+def test_precise_bn_trains_when_the_train_split_leaves_one_row(small, tmp_path):
+    n_train = int(((pd.read_parquet(small / "views.parquet")["split"] == "train")).sum())
+    batch = next(b for b in range(5, 30) if n_train % b == 1)  # the last calibration batch would be 1 row
+    result = train(small, _cfg(batch_size=batch, precise_bn=50, epochs=1), tmp_path / "r", progress=False)
+    assert result.epochs_done == 1
+
+
+def test_a_run_that_failed_before_training_can_simply_be_rerun(tmp_path):
+    data = make_toy_dataset(tmp_path / "toy", 24, seed=1, size=32)
+    views = pd.read_parquet(data / "views.parquet")
+    views.drop(columns=["split"]).to_parquet(data / "views.parquet")
+    out = tmp_path / "run"
+    with pytest.raises(InputError, match="no 'split' column"):
+        train(data, _cfg(epochs=1), out, progress=False)
+    assert not (out / "config.json").exists()
+    views.to_parquet(data / "views.parquet")  # fixed: the same command now starts the run
+    assert train(data, _cfg(epochs=1), out, progress=False).epochs_done == 1
+    views.drop(columns=["split"]).to_parquet(data / "views.parquet")
+    with pytest.raises(InputError, match="no 'split' column"):  # a --single-task run's parent folder too
+        train(data, _cfg(epochs=1, tasks=("heading_angle", "wrong_way"), single_task=True), tmp_path / "st", progress=False)
+    assert not (tmp_path / "st" / "config.json").exists()
+
+
+def test_ctrl_c_during_validation_starts_no_new_epoch(small, tmp_path, monkeypatch):
+    import afford.train.loop as loop
+
+    original, calls = loop._validate, []
+
+    def interrupted_validation(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(loop, "_validate", interrupted_validation)
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        train(small, _cfg(epochs=3, checkpoint_every=0), out, progress=False)
+    ckpt = load_checkpoint(out / "last.pt")
+    assert len(calls) == 1 and (ckpt["epoch"], ckpt["batch_in_epoch"]) == (1, 0)
+    assert len(pd.read_csv(out / "metrics.csv")) == 2  # one train row, one val row
+
+
+def test_init_from_a_single_task_run_takes_that_tasks_model(small, tmp_path):
+    cfg = _cfg(tasks=("heading_angle", "wrong_way"), single_task=True, epochs=1)
+    train(small, cfg, tmp_path / "pre", progress=False)
+    from afford.train.loop import _init_from
+
+    ft = _cfg(tasks=("wrong_way",), epochs=1, init_from=str(tmp_path / "pre"))
+    model = build_model(ft)
+    _init_from(model, ft)
+    assert _same(model.state_dict(), _weights(tmp_path / "pre" / "wrong_way" / "best.pt"))
+    assert train(small, ft, tmp_path / "ft", progress=False).epochs_done == 1
+
+
+def test_resume_elsewhere_keeps_the_precision_auto_chose(small, tmp_path, monkeypatch):
+    import afford.train.loop as loop
+
+    out = tmp_path / "run"
+    train(small, _cfg(epochs=1), out, progress=False)
+    assert TrainConfig.load(out / "config.json").precision == "fp32"  # this CPU: no native bf16
+    monkeypatch.setattr(loop, "_cpu_fast_path", lambda: (True, True))  # a machine with native bf16
+    assert train(small, _cfg(epochs=2), out, resume=True, progress=False).epochs_done == 2
+    assert TrainConfig.load(out / "config.json").precision == "fp32"
+
+
+def test_sizes_and_batches_a_model_cannot_take_are_refused(small, tmp_path, capsys, monkeypatch):
+    from afford.models import create_model
+
+    monkeypatch.setenv("COLUMNS", "200")  # one table row per model
+
+    with pytest.raises(InputError, match=r"input size 38 is too small for model 'seff-alexnet' \(at least 39"):
+        create_model("seff-alexnet", input_size=38)
+    create_model("seff-alexnet", input_size=39)
+    assert main(["models", "--input-size", "32"]) == 0
+    assert "needs at least 39 px" in capsys.readouterr().out
+    with pytest.raises(InputError, match="fewer than 2 images"):
+        train(small, _cfg(batch_size=1, epochs=1), tmp_path / "b1", progress=False)
+
+
+def test_heads_answer_in_fp32_under_bf16_autocast():
+    from afford.models import create_model
+
+    model = create_model("afford-net", tasks=("heading_angle", "distance_to_intersection"), input_size=32, loss="paper")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(torch.rand(2, 3, 32, 32))
+    assert {v.dtype for v in out.values()} == {torch.float32}
+
+
+def test_neighbouring_seeds_do_not_share_shuffles():
+    from afford.train.loop import _Distributed, _epoch_batches
+
+    one = _Distributed(0, 1, torch.device("cpu"))
+    rows = np.arange(64)
+
+    def order(seed, epoch):
+        return np.concatenate([b for _, b in _epoch_batches(rows, epoch, 0, seed, one, 8)])
+
+    assert not np.array_equal(order(0, 1), order(1, 0))
+    assert np.array_equal(order(3, 2), order(3, 2))

@@ -66,12 +66,16 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from afford.label.affordances import TASK_NAMES
-        from afford.models import list_models, model_stats
+        from afford.models import list_models, model_entry, model_stats
 
         table = Table(title="afford models (GFLOPs = 2 x multiply-accumulates, one image, forward)")
         for col in ("model", "input", "params (7 tasks)", "params (1 output)", "GFLOPs", "note"):
             table.add_column(col, justify="left" if col in ("model", "note") else "right")
         for name in list_models():
+            if input_size is not None and input_size < model_entry(name).min_input_size:
+                table.add_row(name, f"{input_size}", "-", "-", "-",
+                              f"needs at least {model_entry(name).min_input_size} px")
+                continue
             multi = model_stats(name, tasks=TASK_NAMES, input_size=input_size)
             single = model_stats(name, tasks=("wrong_way",), input_size=input_size, loss="paper")
             table.add_row(name, f"{multi.input_size}", f"{multi.parameters:,}", f"{single.parameters:,}", f"{multi.gflops:.3f}", multi.note)

@@ -44,8 +44,17 @@ class AffordanceModel(nn.Module):
         self.l2_heads = l2_heads
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """``(N, 3, H, W)`` float in [0, 1] -> ``{task: (N, head_dim)}`` raw outputs."""
-        return self.heads(self.trunk(x))
+        """``(N, 3, H, W)`` float in [0, 1] -> ``{task: (N, head_dim)}`` raw outputs.
+
+        The heads run in fp32 even under bf16 autocast: their outputs are label-scale numbers (the
+        ``paper`` loss regresses degrees and metres directly), which bf16 would round to 3 digits.
+        """
+        features = self.trunk(x)
+        dev = features.device.type
+        if dev in ("cpu", "cuda") and torch.is_autocast_enabled(dev):
+            with torch.autocast(dev, enabled=False):
+                return self.heads(features.float())
+        return self.heads(features)
 
     def loss(self, outputs, targets, known, *, label_smoothing: float = 0.0) -> dict[str, torch.Tensor]:
         """Masked per-task losses (see :meth:`afford.models.heads.Heads.loss`)."""

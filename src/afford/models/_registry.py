@@ -13,24 +13,27 @@ from afford.models.heads import check_loss_mode
 
 @dataclass(frozen=True)
 class ModelEntry:
-    """A registered model: its factory, native input size (pixels, square) and a one-line note."""
+    """A registered model: its factory, native input size (pixels, square), a one-line note, and the
+    smallest input its layers can take."""
 
     name: str
     factory: Callable[..., AffordanceModel]
     input_size: int
     note: str
+    min_input_size: int = 32
 
 
 _REGISTRY: dict[str, ModelEntry] = {}
 
 
-def register_model(name: str, *, input_size: int, note: str = "") -> Callable:
+def register_model(name: str, *, input_size: int, note: str = "", min_input_size: int = 32) -> Callable:
     """Decorator registering ``factory(*, tasks, input_size, loss, **kwargs) -> AffordanceModel`` as ``name``."""
 
     def deco(factory: Callable[..., AffordanceModel]) -> Callable[..., AffordanceModel]:
         if name in _REGISTRY and _REGISTRY[name].factory is not factory:
             raise ValueError(f"model {name!r} is already registered")
-        _REGISTRY[name] = ModelEntry(name, factory, input_size, note or (factory.__doc__ or "").strip().split("\n")[0])
+        _REGISTRY[name] = ModelEntry(name, factory, input_size, note or (factory.__doc__ or "").strip().split("\n")[0],
+                                     min_input_size)
         return factory
 
     return deco
@@ -78,6 +81,6 @@ def create_model(
     """
     entry = model_entry(name)
     size = entry.input_size if input_size is None else int(input_size)
-    if size < 32:
-        raise InputError(f"input size {size} is too small for model {name!r} (at least 32 pixels)")
+    if size < entry.min_input_size:
+        raise InputError(f"input size {size} is too small for model {name!r} (at least {entry.min_input_size} pixels)")
     return entry.factory(tasks=parse_tasks(tasks), input_size=size, loss=check_loss_mode(loss), **kwargs)

@@ -27,7 +27,8 @@ def _pool() -> nn.Module:
     return nn.MaxPool2d(3, stride=2, ceil_mode=True)
 
 
-@register_model("seff-alexnet", input_size=227, note="Seff & Xiao AlexNet, FROM SCRATCH (no Places weights)")
+@register_model("seff-alexnet", input_size=227, note="Seff & Xiao AlexNet, FROM SCRATCH (no Places weights)",
+                min_input_size=39)  # below, its last pooling has no output
 def seff_alexnet(*, tasks: tuple[str, ...], input_size: int, loss: str, dropout: float = 0.5) -> AffordanceModel:
     """Caffe AlexNet as fine-tuned by Seff & Xiao, trained from scratch (their Places weights are unavailable)."""
     side = pooled_size(input_size, 11, 4)

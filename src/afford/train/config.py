@@ -49,7 +49,8 @@ class TrainConfig:
         Keras ``kernel_regularizer=l2(l2)`` on conv and dense kernels: adds ``l2 * sum(w**2)`` to the loss,
         applied exactly as RMSprop weight decay ``2 * l2`` on those kernels only.
     rmsprop_rho, rmsprop_eps
-        Keras RMSprop defaults (0.9, 1e-7), not PyTorch's (0.99, 1e-8).
+        Keras RMSprop defaults (0.9, 1e-7), not PyTorch's (0.99, 1e-8); eps is added to ``sqrt(v)``
+        as in standalone Keras 2.x (tf.keras and Keras 3 add it inside the root: docs/training.md).
     label_smoothing
         ``eps`` for the binary and lanes classification losses while training (0: none; see
         ``afford.models.heads``). Validation always scores the unsmoothed loss, so best-checkpoint

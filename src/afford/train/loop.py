@@ -23,7 +23,9 @@ with ``--deterministic`` and the same thread count; a test checks it). Every fil
 Under ``torchrun`` (DDP) the global batch ``batch_size`` is split evenly over the processes, the
 train split is sharded by ``DistributedSampler``, validation is sharded and all-reduced, and only
 rank 0 writes files. On CUDA BatchNorm becomes SyncBatchNorm (the same statistics as one GPU); on
-CPU (gloo) each process normalises its own share of the batch.
+CPU (gloo) each process normalises its own share of the batch, and before each validation every
+process takes rank 0's running statistics (so the model validated is the model saved). Each task's
+loss is the mean over the known labels of the whole global batch, whichever process holds them.
 """
 
 from __future__ import annotations
@@ -133,6 +135,10 @@ def train(
     """
     console = console or Console(stderr=True)
     deadline = None if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
+    stored = Path(out_dir) / "config.json"
+    if resume and config.precision == "auto" and stored.is_file():
+        # "auto" was resolved when the run started; resuming on another device keeps that precision
+        config = replace(config, precision=TrainConfig.load(stored).precision)
     config = _resolve(config, dataset_dir)
     if not (config.single_task and len(config.tasks) > 1):
         return _train_one(config, Path(out_dir), resume, dataset_dir, console, progress, on_step, deadline)
@@ -140,14 +146,22 @@ def train(
     # task gets an equal share of the time still left, so one slow task cannot starve the later ones;
     # what a task leaves unused (it finished its epochs) passes on to those after it.
     out = Path(out_dir)
-    _prepare_run_dir(out, config, resume)
+    rank0 = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 checks and writes the folder
+    fresh = rank0 and not (out / "config.json").is_file()
+    if rank0:
+        _prepare_run_dir(out, config, resume)
     results: list[TrainResult] = []
-    for i, task in enumerate(config.tasks):
-        console.print(f"[bold]single-task run {i + 1}/{len(config.tasks)}: {task}")
-        sub_resume = resume or (out / task / "config.json").is_file()
-        share = _time_share(deadline, len(config.tasks) - i)
-        results.append(_train_one(replace(config, tasks=(task,)), out / task, sub_resume, dataset_dir, console,
-                                  progress, on_step, share))  # fmt: skip
+    try:
+        for i, task in enumerate(config.tasks):
+            console.print(f"[bold]single-task run {i + 1}/{len(config.tasks)}: {task}")
+            sub_resume = resume or (out / task / "config.json").is_file()
+            share = _time_share(deadline, len(config.tasks) - i)
+            results.append(_train_one(replace(config, tasks=(task,)), out / task, sub_resume, dataset_dir, console,
+                                      progress, on_step, share))  # fmt: skip
+    except BaseException:
+        if fresh and not any((out / t / "last.pt").is_file() for t in config.tasks):
+            (out / "config.json").unlink(missing_ok=True)  # nothing was trained: a plain rerun may start again
+        raise
     stopped = any(r.stopped_early for r in results)
     return TrainResult(out, sum(r.best_val for r in results), min(r.epochs_done for r in results),
                        sum(r.step for r in results), stopped)  # fmt: skip
@@ -162,11 +176,24 @@ def _train_one(config, out, resume, dataset_dir, console, progress, on_step, dea
 
 
 def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, deadline, dist) -> TrainResult:
-    device, cuda, show = dist.device, dist.device.type == "cuda", progress and dist.rank == 0
-    bf16 = config.precision == "bf16"
-    _set_determinism(config.deterministic, cuda)
+    show = progress and dist.rank == 0
+    _set_determinism(config.deterministic, dist.device.type == "cuda")
     views = read_views(dataset_dir, tasks=config.tasks)
+    fresh = dist.rank == 0 and not (out / "config.json").is_file()
     ckpt = _prepare_run_dir(out, config, resume) if dist.rank == 0 else None
+    try:
+        return _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist, views, ckpt)
+    except BaseException:
+        if fresh and not (out / "last.pt").is_file():
+            # Failed before anything was trained (a bad image, no usable rows...): remove the config so
+            # that, once the cause is fixed, a plain rerun starts the run instead of asking for --resume.
+            (out / "config.json").unlink(missing_ok=True)
+        raise
+
+
+def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist, views, ckpt) -> TrainResult:
+    device, cuda = dist.device, dist.device.type == "cuda"
+    bf16 = config.precision == "bf16"
     dist.barrier()  # rank 0 has checked the folder; the others may now read last.pt
     if dist.rank != 0 and (out / "last.pt").is_file():
         ckpt = load_checkpoint(out / "last.pt", config=config)
@@ -216,6 +243,8 @@ def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, de
                         x = augment(x)
                     with _autocast(device, bf16):
                         losses = model.loss(net(x), targets, known, label_smoothing=config.label_smoothing)
+                    if dist.world > 1:
+                        losses = _global_batch_means(losses, known, dist)
                     total = sum(losses.values())
                     optimizer.zero_grad(set_to_none=True)
                     total.backward()
@@ -243,6 +272,8 @@ def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, de
                     pos.epoch, pos.batch = pos.epoch + 1, 0
                 if config.precise_bn:
                     _precise_bn(model, cache.array, train_rows, config, dist, device, cuda)
+                elif dist.world > 1 and not cuda:
+                    _share_rank0_bn_stats(model, dist)
                 val = _validate(model, cache.array, labels, val_rows, config, dist, device, cuda)
                 rows_out = _metric_rows(epoch_label, pos.step, pos.sums, val, config.tasks)
                 pos.history += rows_out
@@ -257,6 +288,8 @@ def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, de
                 if dist.rank == 0:
                     _write_metrics(out / "metrics.csv", pos.history, config.tasks)
                     console.print(f"epoch {epoch_label}: val loss {val['total']:.4f} (best {pos.best_val:.4f})")
+                if not stop.stopped and dist.any(stop.requested()):  # asked for during validation: no new epoch
+                    stop.stopped = True
     finally:
         if writer is not None:
             writer.close()
@@ -331,6 +364,8 @@ def _init_from(model: AffordanceModel, config: TrainConfig) -> None:
     """Start from another run's weights (fine-tuning); its model, tasks, input size and loss must match."""
     source = Path(config.init_from)
     path = source / "best.pt" if source.is_dir() else source
+    if source.is_dir() and not path.is_file() and len(config.tasks) == 1 and (source / config.tasks[0] / "best.pt").is_file():
+        path = source / config.tasks[0] / "best.pt"  # a --single-task run folder: that task's model
     ckpt = load_checkpoint(path, config=config)
     model.load_state_dict(ckpt["model"])
 
@@ -366,6 +401,8 @@ def _wrap(model: nn.Module, config: TrainConfig, dist: _Distributed) -> nn.Modul
 def _local_batch(batch_size: int, world: int) -> int:
     if batch_size % world:
         raise InputError(f"batch size {batch_size} is not divisible by the {world} processes")
+    if batch_size < 2 * world:
+        raise InputError(f"batch size {batch_size} gives a process fewer than 2 images (BatchNorm cannot train on one)")
     return batch_size // world
 
 
@@ -383,11 +420,12 @@ def _set_determinism(deterministic: bool, cuda: bool) -> None:
 def _epoch_batches(train_rows, epoch, first, seed, dist, local_batch) -> Iterator[tuple[int, np.ndarray]]:
     """``(batch number, cache rows)`` of this process for ``epoch``, from batch ``first`` on.
 
-    The permutation is ``DistributedSampler``'s (seeded by ``seed + epoch``), so it is the same on
-    every resume; rows within a batch are sorted for memmap locality.
+    The permutation is ``DistributedSampler``'s (seeded by a hash of ``seed``, plus ``epoch``), so it is
+    the same on every resume; rows within a batch are sorted for memmap locality.
     """
-    sampler = torch.utils.data.DistributedSampler(
-        range(len(train_rows)), num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=seed
+    sampler = torch.utils.data.DistributedSampler(  # it seeds with seed + epoch: mix the run's seed first,
+        range(len(train_rows)), num_replicas=dist.world, rank=dist.rank, shuffle=True,  # or seed s + 1 would
+        seed=int(np.random.SeedSequence([seed, 0x5A]).generate_state(1)[0] >> 1),  # replay seed s one epoch later
     )
     sampler.set_epoch(epoch)
     order = train_rows[np.fromiter(iter(sampler), dtype=np.int64)]
@@ -472,7 +510,7 @@ def _precise_bn(model, array, train_rows, config, dist, device, cuda) -> None:
 
     def batches():  # every process the same number of batches (SyncBatchNorm gathers in each forward)
         for chunk in chunks:
-            if len(chunk) >= dist.world:
+            if len(chunk) >= 2 * dist.world:  # BatchNorm in train mode needs 2 rows per process
                 x, _, _ = _load_batch(array, {}, np.sort(chunk[dist.rank :: dist.world]), device, cuda)
                 yield x
 
@@ -504,6 +542,26 @@ def _validate(model, array, labels, val_rows, config, dist, device, cuda) -> dic
     model.train()
     means = {t: float(sums[0, i] / sums[1, i]) if sums[1, i] > 0 else 0.0 for i, t in enumerate(tasks)}
     return {**means, "total": sum(means.values())}
+
+
+def _global_batch_means(losses: dict[str, torch.Tensor], known: dict[str, torch.Tensor], dist) -> dict[str, torch.Tensor]:
+    """Rescale each process's per-task mean over its known rows so that DDP's gradient average is the
+    mean over the known rows of the whole global batch (a rank holding 1 of 9 known distances must
+    weigh 1/9, not 1/2)."""
+    tasks = list(losses)
+    counts = torch.stack([known[t].sum() for t in tasks]).double()
+    total = counts.clone()
+    dist.all_reduce(total)
+    scale = (counts * dist.world / total.clamp(min=1.0)).to(next(iter(losses.values())).dtype)
+    return {t: losses[t] * scale[i] for i, t in enumerate(tasks)}
+
+
+def _share_rank0_bn_stats(model: nn.Module, dist) -> None:
+    """CPU DDP (no SyncBatchNorm): each process updated its BatchNorm running statistics from its own
+    share of the batches; give every process rank 0's, so validation scores the model rank 0 saves."""
+    for bn in batchnorm_layers(model):
+        for buf in (bn.running_mean, bn.running_var):
+            torch.distributed.broadcast(buf, 0)
 
 
 def _accumulate(sums: dict, losses: dict[str, torch.Tensor]) -> None:

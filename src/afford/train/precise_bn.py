@@ -35,10 +35,13 @@ def calibration_rows(train_rows: np.ndarray, *, seed: int, batch_size: int, n_ba
 
     The first rows of a permutation of ``train_rows`` seeded by ``seed``, cut into batches of
     ``batch_size``: the same images at every validation, so a resumed run recomputes exactly what an
-    uninterrupted one does.
+    uninterrupted one does. A last batch of one row joins the one before (as in training).
     """
     order = np.random.default_rng([seed, 0xB7]).permutation(train_rows)
-    return [order[k : k + batch_size] for k in range(0, min(len(order), n_batches * batch_size), batch_size)]
+    chunks = [order[k : k + batch_size] for k in range(0, min(len(order), n_batches * batch_size), batch_size)]
+    if len(chunks) > 1 and len(chunks[-1]) == 1:  # BatchNorm cannot take one row: it joins the batch before
+        chunks[-2:] = [np.concatenate(chunks[-2:])]
+    return chunks
 
 
 @torch.no_grad()
