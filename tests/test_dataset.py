@@ -117,6 +117,32 @@ def test_rebuild_is_byte_identical_and_resume_loses_nothing(world, tmp_path):
     assert done.already_complete and done.views == 60
 
 
+def test_resume_after_the_source_changed_rebuilds_the_shifted_chunks(world, tmp_path):
+    # The folder gains a panorama that sorts first while the build is interrupted: every chunk after
+    # it shifts, so resuming by chunk number alone duplicated one panorama and lost another.
+    net, folder, _ = world
+    cfg = BuildConfig(chunk_panos=3)
+    calls = []
+
+    def interrupt(done, total):
+        calls.append(done)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg, progress=interrupt)
+    cv2.imwrite(str(folder / "panos" / "p00a.jpg"), cv2.cvtColor(_pano_image(99), cv2.COLOR_RGB2BGR))
+    lat, lon = latlon(1.5, -66)
+    with open(folder / "panoramas.csv", "a") as f:
+        f.write(f"p00a,panos/p00a.jpg,{lat:.9f},{lon:.9f},0.0,2020-05,\n")
+    again = build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg)
+    views = pd.read_parquet(tmp_path / "b" / "views.parquet")
+    assert views["view_id"].is_unique and views["pano_id"].nunique() == 11 and again.panoramas == 11
+    fresh = build_dataset(LocalFolderSource(folder), net, tmp_path / "c", cfg)
+    assert fresh.views == again.views
+    assert _digest(tmp_path / "b") == _digest(tmp_path / "c")
+
+
 def test_other_arguments_are_refused(world, tmp_path):
     net, folder, _ = world
     build_dataset(LocalFolderSource(folder), net, tmp_path / "a", BuildConfig(views_per_pano=2))
@@ -199,10 +225,33 @@ def test_split_buffer_separates_sides():
     assert (sides == "test").mean() == pytest.approx(0.2, abs=0.01)
 
 
+def test_block_split_reaches_its_fractions_with_unequal_blocks():
+    # One big block and many small ones (as SF at 250 m: 15 blocks of 2 to 110 panoramas): giving a
+    # block the side of its first panorama let a straddling block take all of val.
+    rng = np.random.default_rng(1)
+    big = np.column_stack([60 + rng.uniform(0, 0.002, 300), 5.9 + rng.uniform(0, 0.004, 300)])
+    small = np.column_stack([60.004 + rng.uniform(0, 0.02, 400), 5.9 + rng.uniform(0, 0.04, 400)])
+    lat, lon = np.r_[big[:, 0], small[:, 0]], np.r_[big[:, 1], small[:, 1]]
+    for seed in range(5):
+        sides = assign_splits(lat, lon, SplitConfig(by="block", block_m=250, buffer_m=0, seed=seed))
+        share = {s: float((sides == s).mean()) for s in ("train", "val", "test")}
+        assert share["val"] > 0.05 and share["test"] > 0.1 and share["train"] > 0.4, (seed, share)
+    with pytest.raises(InputError, match="only 1 blocks of 250 m hold panoramas: none is left for val, train"):
+        assign_splits(np.full(10, 60.0), np.full(10, 5.9), SplitConfig(by="block", block_m=250))
+
+
 def test_split_errors(tmp_path):
     with pytest.raises(InputError, match="unknown split method"):
         SplitConfig(by="alphabetical")
     with pytest.raises(Exception, match="no views.parquet"):
+        split_dataset(tmp_path)
+    views = pd.DataFrame({"view_id": ["a", "b", "c"], "pano_id": pd.array(["p", None, "q"], dtype="string"),
+                          "lat": [60.0, 60.0, 60.001], "lon": [5.9, 5.9, 5.9]})
+    views.to_parquet(tmp_path / "views.parquet")
+    with pytest.raises(InputError, match=r"1 row\(s\) have no pano_id \(first: row 1\)"):
+        split_dataset(tmp_path)
+    views.assign(pano_id=["p", "r", "q"], lat=[60.0, np.nan, 60.001]).to_parquet(tmp_path / "views.parquet")
+    with pytest.raises(InputError, match=r"1 panorama\(s\) have no finite lat/lon \(first: r\)"):
         split_dataset(tmp_path)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 
 import cv2
 import numpy as np
@@ -148,8 +149,59 @@ def test_image_cache_is_rebuilt_when_the_parquet_changes(tmp_path):
     views.loc[0, "status"] = "no_road"
     views.to_parquet(ds / "views.parquet")
     new = ImageCache(ds, progress=False)
-    assert new.path != old and not old.exists() and views_hash(ds)[:16] in new.path.name
+    assert new.path != old and not old.exists() and new.digest != views_hash(ds)
     assert len(new) == int((views["status"] == "ok").sum())
+
+
+def test_image_cache_is_rebuilt_when_an_image_changes_in_place(tmp_path):
+    # views.parquet stays byte-identical (faces blurred, or a rebuild with other crop settings)
+
+    ds = make_toy_dataset(tmp_path / "d", 10, seed=2, size=32)
+    first = ImageCache(ds, progress=False)
+    image = ds / first.views["image"].iloc[0]
+    before = views_hash(ds)
+    cv2.imwrite(str(image), np.zeros((32, 32, 3), np.uint8))
+    os.utime(image, ns=(image.stat().st_atime_ns, image.stat().st_mtime_ns + 10**9))
+    again = ImageCache(ds, progress=False)
+    assert views_hash(ds) == before and again.path != first.path
+    assert int(np.asarray(again.array[0]).max()) == 0 and int(np.asarray(first.array[0]).max()) > 0
+
+
+def test_two_jobs_building_one_cache_take_turns(tmp_path):
+    import threading
+
+    ds = make_toy_dataset(tmp_path / "d", 40, seed=2, size=32)
+    results, errors = [], []
+
+    def job():
+        try:
+            results.append(ImageCache(ds, size=24, progress=False).path)
+        except Exception as exc:  # noqa: BLE001 - the test reports any failure
+            errors.append(exc)
+
+    threads = [threading.Thread(target=job) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(set(results)) == 1 and results[0].is_file()
+
+
+def test_views_with_null_ids_status_or_images_are_refused(tmp_path):
+    ds = make_toy_dataset(tmp_path / "d", 6, seed=2, size=32)
+    views = pd.read_parquet(ds / "views.parquet")
+    for col, match in (("status", "have no status"), ("view_id", "have no view_id"), ("image", "have no image")):
+        bad = views.copy()
+        bad[col] = bad[col].astype("string")
+        bad.loc[bad.index[bad["status"] == "ok"][0], col] = None
+        bad.to_parquet(ds / "views.parquet")
+        with pytest.raises(InputError, match=match):
+            read_views(ds)
+    dup = views.copy()
+    dup.loc[1, "view_id"] = dup.loc[0, "view_id"]
+    dup.to_parquet(ds / "views.parquet")
+    with pytest.raises(InputError, match="view_id is not unique"):
+        read_views(ds)
 
 
 def test_an_interrupted_cache_build_resumes(tmp_path, monkeypatch):

@@ -72,11 +72,13 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
                                progress=lambda done, total: bar.update(task, completed=done))
     console.print(f"dataset: {result.views:,} views of {result.panoramas:,} panoramas in {data}", soft_wrap=True)
 
-    # 3. a geographic split: whole 250 m blocks held out, 30 m buffer between sides.
+    # 3. a geographic split: whole 250 m blocks held out, 60 m buffer between sides (blocks border
+    # each other, and a view sees the road tens of metres ahead: 30 m let test views look at streets
+    # that train cameras stood on).
     views = pd.read_parquet(data / "views.parquet")
     if "split" not in views.columns:
         counts = split_dataset(data, SplitConfig(by="block", block_m=250.0, test_fraction=0.2, val_fraction=0.1,
-                                                 buffer_m=30.0, seed=0))
+                                                 buffer_m=60.0, seed=0))
         console.print(f"split by 250 m blocks: {counts['views']}", soft_wrap=True)
 
     # 4. train afford-net, all seven affordances at once, for a bounded time (resumes).

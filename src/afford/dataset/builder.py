@@ -203,16 +203,21 @@ def build_dataset(
     cropper = Cropper(config.crop)
     seen: set[str] = set()
     total = len(source) if hasattr(source, "__len__") else None
-    done = 0
+    done, n_chunks = 0, 0
     with ThreadPoolExecutor(max_workers=2) as pool:
         for k, chunk in enumerate(_chunks(iter(source), config.chunk_panos)):
             part = parts / f"part-{k:06d}.parquet"
             skipped_file = parts / f"skipped-{k:06d}.json"
+            ids_file = parts / f"ids-{k:06d}.json"
+            n_chunks = k + 1
             fresh, duplicates = [], []
             for pano in chunk:
                 (duplicates if pano.pano_id in seen else fresh).append(pano)
                 seen.add(pano.pano_id)
-            if part.is_file() and skipped_file.is_file():
+            ids = [p.pano_id for p in chunk]
+            # A chunk is done only if it holds the same panoramas: a source that gained or lost
+            # panoramas since the interruption shifts every later chunk, which is then rebuilt.
+            if part.is_file() and skipped_file.is_file() and ids_file.is_file() and _read_ids(ids_file) == ids:
                 result.resumed_chunks += 1
             else:
                 rows, skipped = _build_chunk(fresh, network, out, config, cropper, pool, source)
@@ -221,10 +226,18 @@ def build_dataset(
                 with atomic_path(part) as tmp:
                     pq.write_table(pa.Table.from_pandas(table, preserve_index=False), tmp)
                 write_json_atomic(skipped_file, skipped)
+                write_json_atomic(ids_file, ids)  # last: it marks the chunk complete
             done += len(chunk)
             if progress is not None:
                 progress(done, total)
-    return _finish(out, meta, result)
+    return _finish(out, meta, result, n_chunks)
+
+
+def _read_ids(path: Path) -> list[str] | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
 
 
 def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
@@ -329,14 +342,18 @@ def _label_rows(rows: list[dict[str, Any]], network: RoadNetwork, config: BuildC
     return table
 
 
-def _finish(out: Path, meta: dict[str, Any], result: BuildResult) -> BuildResult:
-    parts = sorted((out / ".build").glob("part-*.parquet"))
+def _finish(out: Path, meta: dict[str, Any], result: BuildResult, n_chunks: int) -> BuildResult:
+    build = out / ".build"
+    parts = [build / f"part-{k:06d}.parquet" for k in range(n_chunks)]  # not parts of a larger, older source
     tables = [pq.read_table(p) for p in parts]
     tables = [t for t in tables if t.num_rows] or tables[:1]
     views = pa.concat_tables(tables, promote_options="default").to_pandas() if tables else pd.DataFrame()
     views = _typed(views)
+    if len(views) and views["view_id"].duplicated().any():  # a guard: the format promises unique ids
+        first = views.loc[views["view_id"].duplicated(), "view_id"].iloc[0]
+        raise InputError(f"the build produced view_id {first} twice; delete {build} and build again", path=out)
     skipped: list[tuple[str, str]] = []
-    for p in sorted((out / ".build").glob("skipped-*.json")):
+    for p in (build / f"skipped-{k:06d}.json" for k in range(n_chunks)):
         skipped += [(s["pano_id"], s["reason"]) for s in json.loads(p.read_text(encoding="utf-8"))]
     with atomic_path(out / "views.parquet") as tmp:
         pq.write_table(pa.Table.from_pandas(views, preserve_index=False), tmp)

@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -69,6 +70,17 @@ def read_views(
     missing = [c for c in dict.fromkeys(needed) if c not in views.columns]
     if missing:
         raise InputError(f"missing column(s) {', '.join(missing)} (needed by tasks {', '.join(tasks)})", path=path)
+    for col in ("view_id", "status"):
+        nulls = views[col].isna()
+        if nulls.any():
+            raise InputError(f"{int(nulls.sum())} row(s) have no {col} (first: row {int(np.flatnonzero(nulls)[0])})", path=path)
+    no_image = (views["status"] == "ok") & views["image"].isna()
+    if no_image.any():
+        first = views.loc[no_image, "view_id"].iloc[0]
+        raise InputError(f"{int(no_image.sum())} usable (status ok) row(s) have no image (first: view {first})", path=path)
+    dup = views["view_id"].duplicated()
+    if dup.any():
+        raise InputError(f"view_id is not unique: {int(dup.sum())} repeated (first: {views.loc[dup, 'view_id'].iloc[0]})", path=path)
     if check_images:
         ok = views.loc[views["status"] == "ok", "image"].astype(str)
         absent = [p for p in ok if not (root / p).is_file()]
@@ -86,13 +98,30 @@ def views_hash(dataset_dir: str | Path) -> str:
     return h.hexdigest()
 
 
+def images_fingerprint(dataset_dir: str | Path, views: pd.DataFrame) -> str:
+    """SHA-256 (hex) of the build config (``dataset.json``) and every usable image's path, size and
+    modification time: changes when images are rebuilt or edited in place although ``views.parquet``
+    stays byte-identical (other crop settings, JPEG quality, faces blurred). One ``stat`` per image."""
+    root = Path(dataset_dir)
+    h = hashlib.sha256()
+    meta = root / "dataset.json"
+    h.update(meta.read_bytes() if meta.is_file() else b"-")
+    for rel in views.loc[views["status"] == "ok", "image"].astype(str):
+        try:
+            st = (root / rel).stat()
+            h.update(f"{rel}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except FileNotFoundError:
+            h.update(f"{rel}\0missing\n".encode())
+    return h.hexdigest()
+
+
 def label_arrays(views: pd.DataFrame, tasks: tuple[str, ...]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``{task: (values float32 (N,), known bool (N,))}`` in label units.
 
     A label is known where it is not null and the row's ``status`` is ``ok``; the distance is known
     only where ``intersection_ahead == 1`` as well. Unknown values are 0 (but never rely on that).
     """
-    ok = (views["status"] == "ok").to_numpy()
+    ok = views["status"].eq("ok").fillna(False).to_numpy(dtype=bool)
     out = {}
     for t in tasks:
         col = pd.to_numeric(views[BY_NAME[t].column], errors="coerce").astype("float64")
@@ -131,8 +160,10 @@ class ImageCache:
     """Every ``status == "ok"`` view's image, decoded once into a uint8 ``(N, 3, S, S)`` RGB memmap.
 
     Row ``i`` of :attr:`array` is row ``i`` of :attr:`views` (the ok rows of ``views.parquet`` in file
-    order). The file is ``<cache_dir>/images_<S>px_<hash>.npy``, keyed by the size and views.parquet's
-    content hash: a changed parquet builds a new file (and deletes the stale one of that size). The
+    order). The file is ``<cache_dir>/images_<S>px_<hash>.npy``, keyed by the size, views.parquet's
+    content hash and :func:`images_fingerprint` (dataset.json and each image's size and mtime): a
+    changed parquet or image builds a new file (and deletes the stale one of that size); concurrent
+    jobs on one dataset take turns through a lock file, the later one reusing the earlier's. The
     build writes a ``.partial`` file and records its progress every 512 images, so an interrupted build
     resumes where it stopped; the final name appears only when complete (rename).
 
@@ -165,13 +196,16 @@ class ImageCache:
         self.root = Path(dataset_dir)
         all_views = read_views(self.root, tasks=()) if views is None else views
         self.views = all_views[all_views["status"] == "ok"].reset_index(drop=True)
-        self.digest = views_hash(self.root)
+        # the cache is keyed by the views AND the image files, so rebuilt or edited images are re-read
+        self.digest = hashlib.sha256((views_hash(self.root) + images_fingerprint(self.root, all_views)).encode()).hexdigest()
         if size is None:
             size = self._stored_size()
         self.size = int(size)
         self.path = _cache_dir(self.root, cache_dir) / f"images_{self.size}px_{self.digest[:16]}.npy"
         if not self.path.is_file():
-            self._build(workers or os.cpu_count() or 1, progress)
+            with _exclusive(self.path.with_name(self.path.name + ".lock")):  # two jobs on one dataset
+                if not self.path.is_file():  # the other job may have built it while we waited
+                    self._build(workers or os.cpu_count() or 1, progress)
         self.array: np.ndarray = np.load(self.path, mmap_mode="r")
         if self.array.shape != (len(self.views), 3, self.size, self.size):
             raise InputError(f"cache has shape {self.array.shape}, expected {(len(self.views), 3, self.size, self.size)}; delete it", path=self.path)
@@ -211,6 +245,22 @@ class ImageCache:
         for stale in self.path.parent.glob(f"images_{self.size}px_*.npy"):
             if stale != self.path:
                 stale.unlink(missing_ok=True)
+
+
+@contextmanager
+def _exclusive(lock_path: Path):
+    """Hold an exclusive advisory lock on ``lock_path`` (POSIX ``flock``; no lock where unavailable)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: concurrent builds are then the user's to avoid
+        yield
+        return
+    with open(lock_path, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _cache_dir(root: Path, cache_dir: str | Path | None) -> Path:

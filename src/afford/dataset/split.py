@@ -37,13 +37,16 @@ class SplitConfig:
     by
         ``longitude`` (test = the eastern-most panoramas, like Seff & Xiao's held-out
         eastern block; val next to the west of it), ``latitude`` (test = northern-most),
-        ``block`` (square blocks of ``block_m`` assigned at random to reach the
-        fractions), or ``random`` (per panorama; named explicitly because nearby
+        ``block`` (square blocks of ``block_m`` dealt in random order, each to the side
+        furthest below its share), or ``random`` (per panorama; named explicitly because nearby
         views then leak between sides).
     test_fraction, val_fraction
         Shares of panoramas before the buffer is applied.
     buffer_m
-        Minimum distance between panoramas on different sides.
+        Minimum distance between panoramas on different sides. It is measured between camera
+        positions, while a view sees the road tens of metres ahead: with ``block`` (test blocks
+        border train blocks) 30 m left 231 of 1,812 SF test views with a train camera within 60 m
+        in their field of view; use 60 m or more there.
     block_m
         Block size for ``by="block"``.
     reverse
@@ -85,29 +88,37 @@ def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitC
     elif config.by == "block":
         bx, by = np.floor(x / config.block_m).astype(np.int64), np.floor(y / config.block_m).astype(np.int64)
         _, block = np.unique(np.stack([bx, by], axis=1), axis=0, return_inverse=True)
-        block = block.ravel()
-        block_order = rng.permutation(block.max() + 1)
-        rank = np.empty_like(block_order)
-        rank[block_order] = np.arange(len(block_order))
-        order = np.lexsort((np.arange(n), rank[block]))  # whole blocks, in random block order
+        return _apply_buffer(_whole_blocks(block.ravel(), rng, n_test, n_val, config.block_m), x, y, config.buffer_m)
     else:
         order = rng.permutation(n)
     split = np.full(n, "train", dtype=object)
     split[order[:n_test]] = "test"
     split[order[n_test : n_test + n_val]] = "val"
-    if config.by == "block":
-        split = _whole_blocks(split, order, block, n_test, n_val)
     return _apply_buffer(split, x, y, config.buffer_m)
 
 
-def _whole_blocks(split: np.ndarray, order: np.ndarray, block: np.ndarray, n_test: int, n_val: int) -> np.ndarray:
-    """Give each block the side of its first panorama in ``order`` (blocks are never cut in two)."""
-    out = split.copy()
-    first_side: dict[int, str] = {}
-    for i in order:
-        first_side.setdefault(int(block[i]), split[i])
-        out[i] = first_side[int(block[i])]
-    return out
+def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_val: int, block_m: float) -> np.ndarray:
+    """Sides for panoramas in ``block`` (block index per panorama), blocks never cut in two.
+
+    Blocks are dealt in a random order, each to the side that is least full relative to its target
+    (ties: test, val, train), so every side gets close to its share however unequal the blocks are
+    (giving a block the side of its first panorama in a random panorama order let one straddling
+    block take the whole val share). A side with a non-zero target that gets no block is an error.
+    """
+    n = len(block)
+    targets = {"test": n_test, "val": n_val, "train": n - n_test - n_val}
+    filled = dict.fromkeys(targets, 0)
+    sizes = np.bincount(block)
+    side_of = np.empty(len(sizes), dtype=object)
+    for b in rng.permutation(len(sizes)):
+        side = min((s for s in targets if targets[s] > 0), key=lambda s: filled[s] / targets[s])
+        side_of[b] = side
+        filled[side] += int(sizes[b])
+    empty = [s for s in targets if targets[s] > 0 and filled[s] == 0]
+    if empty:
+        raise InputError(f"only {len(sizes)} blocks of {block_m:g} m hold panoramas: none is left for "
+                         f"{', '.join(empty)}; use a smaller block_m")
+    return side_of[block]
 
 
 def _apply_buffer(split: np.ndarray, x: np.ndarray, y: np.ndarray, buffer_m: float) -> np.ndarray:
@@ -136,9 +147,16 @@ def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) 
     missing = [c for c in ("pano_id", "lat", "lon") if c not in views.columns]
     if missing:
         raise InputError(f"missing column(s) {', '.join(missing)}", path=path)
+    no_id = views["pano_id"].isna()
+    if no_id.any():
+        raise InputError(f"{int(no_id.sum())} row(s) have no pano_id (first: row {int(np.flatnonzero(no_id)[0])})", path=path)
     panos = views.groupby("pano_id", sort=True)[["lat", "lon"]].first()
+    bad = ~(np.isfinite(panos["lat"].to_numpy(np.float64, na_value=np.nan))
+            & np.isfinite(panos["lon"].to_numpy(np.float64, na_value=np.nan)))
+    if bad.any():
+        raise InputError(f"{int(bad.sum())} panorama(s) have no finite lat/lon (first: {panos.index[bad][0]})", path=path)
     sides = pd.Series(assign_splits(panos["lat"].to_numpy(), panos["lon"].to_numpy(), config), index=panos.index)
-    views["split"] = pd.array(views["pano_id"].map(sides).to_numpy(dtype=str), dtype="string")
+    views["split"] = views["pano_id"].map(sides).astype("string")
     table = pa.Table.from_pandas(views, preserve_index=False)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)

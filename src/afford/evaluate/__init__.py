@@ -291,7 +291,11 @@ def _tune_thresholds(
         if "split" in views.columns else views.iloc[:0]
     if val.empty:
         raise InputError("--threshold val needs labelled views in the val split", path=dataset)
-    preds = _predict_split(run, val, dataset, out, key={**key, "split": "val", "tuning": str(dataset)},
+    from afford.dataset.reader import images_fingerprint, views_hash
+
+    key = {**key, "split": "val", "tuning": str(dataset), "views_sha256": views_hash(dataset),
+           "images_sha256": images_fingerprint(dataset, views)}
+    preds = _predict_split(run, val, dataset, out, key=key,
                            batch_size=batch_size, partial_name=".partial-val")
     thresholds: dict[str, float] = {}
     for task in tasks:
@@ -539,7 +543,7 @@ def evaluate(
         What was written to ``metrics.json``.
     """
     from afford import __version__
-    from afford.dataset.reader import read_views, views_hash
+    from afford.dataset.reader import images_fingerprint, read_views, views_hash
     from afford.train import load_run
 
     loaded = run if hasattr(run, "predict") else None
@@ -568,7 +572,8 @@ def evaluate(
     views_sha = views_hash(dataset)
     ckpt_sha = _checkpoint_hash(run_dir, config.which)
     run_config = _plain(run.config)
-    key = {"checkpoint_sha256": ckpt_sha, "views_sha256": views_sha, "split": config.split,
+    key = {"checkpoint_sha256": ckpt_sha, "views_sha256": views_sha, "images_sha256": images_fingerprint(dataset, views),
+           "split": config.split,
            "chunk_views": _CHUNK_VIEWS, "which": config.which}
     out.mkdir(parents=True, exist_ok=True)
     preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)
