@@ -146,12 +146,15 @@ def train(
     # task gets an equal share of the time still left, so one slow task cannot starve the later ones;
     # what a task leaves unused (it finished its epochs) passes on to those after it.
     out = Path(out_dir)
-    rank0 = int(os.environ.get("RANK", "0")) == 0  # under torchrun only rank 0 checks and writes the folder
-    fresh = rank0 and not (out / "config.json").is_file()
-    if rank0:
-        _prepare_run_dir(out, config, resume)
+    # Under torchrun one process group serves every sub-run (destroying and re-creating it between
+    # them raced: a fast rank could reach the previous run's store and hang), and only rank 0 checks
+    # and writes the parent folder.
+    outer = _Distributed.start(config.device)
+    fresh = outer.rank == 0 and not (out / "config.json").is_file()
     results: list[TrainResult] = []
     try:
+        if outer.rank == 0:
+            _prepare_run_dir(out, config, resume)
         for i, task in enumerate(config.tasks):
             console.print(f"[bold]single-task run {i + 1}/{len(config.tasks)}: {task}")
             sub_resume = resume or (out / task / "config.json").is_file()
@@ -162,6 +165,8 @@ def train(
         if fresh and not any((out / t / "last.pt").is_file() for t in config.tasks):
             (out / "config.json").unlink(missing_ok=True)  # nothing was trained: a plain rerun may start again
         raise
+    finally:
+        outer.stop()
     stopped = any(r.stopped_early for r in results)
     return TrainResult(out, sum(r.best_val for r in results), min(r.epochs_done for r in results),
                        sum(r.step for r in results), stopped)  # fmt: skip
