@@ -95,20 +95,25 @@ def test_yaw_sampler_is_seeded_per_panorama(world):
     assert fixed.tolist() == [0.0, -160.0]
 
 
+def _interrupt_after(n_chunks: int):
+    """A build progress callback that raises KeyboardInterrupt (as Ctrl-C) after ``n_chunks`` chunks."""
+    calls = []
+
+    def interrupt(done, total):
+        calls.append(done)
+        if len(calls) == n_chunks:
+            raise KeyboardInterrupt
+
+    return interrupt
+
+
 def test_rebuild_is_byte_identical_and_resume_loses_nothing(world, tmp_path):
     net, folder, _ = world
     cfg = BuildConfig(chunk_panos=3)
     build_dataset(LocalFolderSource(folder), net, tmp_path / "a", cfg)
 
-    calls = []
-
-    def interrupt(done, total):
-        calls.append(done)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg, progress=interrupt)
+        build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg, progress=_interrupt_after(2))
     assert not (tmp_path / "b" / "views.parquet").exists()
     again = build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg)
     assert again.resumed_chunks == 2
@@ -122,15 +127,8 @@ def test_resume_after_the_source_changed_rebuilds_the_shifted_chunks(world, tmp_
     # it shifts, so resuming by chunk number alone duplicated one panorama and lost another.
     net, folder, _ = world
     cfg = BuildConfig(chunk_panos=3)
-    calls = []
-
-    def interrupt(done, total):
-        calls.append(done)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-
     with pytest.raises(KeyboardInterrupt):
-        build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg, progress=interrupt)
+        build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg, progress=_interrupt_after(2))
     cv2.imwrite(str(folder / "panos" / "p00a.jpg"), cv2.cvtColor(_pano_image(99), cv2.COLOR_RGB2BGR))
     lat, lon = latlon(1.5, -66)
     with open(folder / "panoramas.csv", "a") as f:

@@ -527,8 +527,15 @@ def test_precise_bn_never_forms_a_one_row_batch():
 
 
 def test_precise_bn_trains_when_the_train_split_leaves_one_row(small, tmp_path):
-    n_train = int(((pd.read_parquet(small / "views.parquet")["split"] == "train")).sum())
+    from afford.train.precise_bn import calibration_rows
+
+    views = pd.read_parquet(small / "views.parquet")
+    ok = views[views["status"] == "ok"].reset_index(drop=True)
+    labelled = np.logical_or.reduce([k for _, k in label_arrays(ok, TrainConfig().tasks).values()])
+    n_train = int(((ok["split"] == "train").to_numpy() & labelled).sum())  # the rows training steps over
     batch = next(b for b in range(5, 30) if n_train % b == 1)  # the last calibration batch would be 1 row
+    assert len(np.arange(n_train)[(n_train // batch) * batch :]) == 1  # the case the fix is for
+    assert min(len(c) for c in calibration_rows(np.arange(n_train), seed=0, batch_size=batch, n_batches=50)) > 1
     result = train(small, _cfg(batch_size=batch, precise_bn=50, epochs=1), tmp_path / "r", progress=False)
     assert result.epochs_done == 1
 

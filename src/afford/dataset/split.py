@@ -45,8 +45,8 @@ class SplitConfig:
     buffer_m
         Minimum distance between panoramas on different sides. It is measured between camera
         positions, while a view sees the road tens of metres ahead: with ``block`` (test blocks
-        border train blocks) 30 m left 231 of 1,812 SF test views with a train camera within 60 m
-        in their field of view; use 60 m or more there.
+        border train blocks) 30 m lets test views look at places train cameras stood; use 60 m or
+        more there.
     block_m
         Block size for ``by="block"``.
     reverse

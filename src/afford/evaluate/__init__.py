@@ -291,11 +291,7 @@ def _tune_thresholds(
         if "split" in views.columns else views.iloc[:0]
     if val.empty:
         raise InputError("--threshold val needs labelled views in the val split", path=dataset)
-    from afford.dataset.reader import images_fingerprint, views_hash
-
-    key = {**key, "split": "val", "tuning": str(dataset), "views_sha256": views_hash(dataset),
-           "images_sha256": images_fingerprint(dataset, views)}
-    preds = _predict_split(run, val, dataset, out, key=key,
+    preds = _predict_split(run, val, dataset, out, key={**key, "split": "val", "tuning": str(dataset)},
                            batch_size=batch_size, partial_name=".partial-val")
     thresholds: dict[str, float] = {}
     for task in tasks:
@@ -579,7 +575,9 @@ def evaluate(
     preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)
     thresholds = {t: 0.5 if config.threshold == "val" else float(config.threshold) for t in tasks}
     if config.threshold == "val":
-        tuned, threshold_note = _tune_thresholds(run, base_views, base_src, out, tasks, key, config.batch_size)
+        base_key = key if base_src.resolve() == dataset.resolve() else {  # the tuning rows' dataset version
+            **key, "views_sha256": views_hash(base_src), "images_sha256": images_fingerprint(base_src, base_views)}
+        tuned, threshold_note = _tune_thresholds(run, base_views, base_src, out, tasks, base_key, config.batch_size)
         thresholds.update(tuned)
     else:
         threshold_note = f"fixed at {float(config.threshold):g}"
