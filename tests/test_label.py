@@ -405,3 +405,31 @@ def test_travel_heading_across_the_matched_road_is_flagged_not_relabelled(straig
     assert val(f, "across", "status") == "ok" and val(f, "across", "heading_angle_deg") == 80.0  # labels as defined
     strict = labels(straight, view("edge", 1, 0, 45.0, 40.0), config=LabelConfig(off_axis_warn_deg=30.0))
     assert "match:travel_off_axis" in val(strict, "edge", "reasons")
+
+
+def test_a_junction_under_a_bridge_is_not_the_bridge_cameras(tmp_path):
+    b = OsmBuilder()
+    b.node("S", 0, -100), b.node("J", 0, 0), b.node("N", 0, 100), b.node("W", -100, 0), b.node("E", 100, 0)
+    b.way(1, ["S", "J", "N"], highway="residential")
+    b.way(2, ["W", "J", "E"], highway="residential")
+    b.node("b0", -100, -100), b.node("b3", 100, 100)
+    b.way(3, ["b0", "b3"], highway="primary", bridge="yes", layer="1")  # over J, no shared node
+    # a ramp whose junction is at the bridge's level: that one the camera does stand in
+    b.node("r0", 500, 0), b.node("r1", 600, 0), b.node("r2", 600, 100), b.node("r3", 700, 0)
+    b.way(4, ["r0", "r1"], highway="primary", bridge="yes", layer="1")
+    b.way(5, ["r1", "r2"], highway="primary", bridge="yes", layer="1")
+    b.way(6, ["r1", "r3"], highway="primary", bridge="yes", layer="1")
+    net = RoadNetwork.from_file(b.write(tmp_path / "bridge_over.osm"))
+    f = labels(
+        net,
+        view("bridge_look_N", 3.5, 3.5, 0.0, 45.0),  # 4.95 m from J in plan, 45 deg off the bridge
+        view("bridge_look_NE", 3.5, 3.5, 45.0, 45.0),
+        view("street_at_J", 0, -4.5, 0.0, 0.0),  # 3.2 m from the bridge in plan: unambiguous
+        view("ramp_at_r1", 597, 0, 90.0, 90.0),
+    )
+    assert val(f, "bridge_look_N", "way_id") == 3
+    assert val(f, "bridge_look_N", "drivable_heading") == 0  # the lower street's north is not legal here
+    assert val(f, "bridge_look_NE", "intersection_ahead") == 0  # no junction on the bridge
+    assert "ID:in_junction" not in val(f, "bridge_look_NE", "reasons")
+    assert "ID:in_junction" in val(f, "street_at_J", "reasons")  # the street's own junction still counts
+    assert "ID:in_junction" in val(f, "ramp_at_r1", "reasons")

@@ -177,3 +177,73 @@ def test_real_maps_load(sf_overpass, helsinki_pbf, shared_data):
         assert RoadNetwork.from_file(shared_data / "osm-bayarea-osmnx-fixtures" / name).summary()["edges"] > 10
     uw = RoadNetwork.from_file(shared_data / "osm-waterloo-uwaterloo" / "uw_campus_2025.osm.bz2")
     assert uw.summary()["road_km"] > 5
+
+
+@pytest.mark.parametrize(
+    ("tags", "expected"),
+    [
+        # OSM Key:lanes: lanes = lanes:forward + lanes:backward + lanes:both_ways (a centre turn lane)
+        ({"lanes": "3", "lanes:forward": "1", "lanes:both_ways": "1"}, (1, 1)),
+        ({"lanes": "5", "lanes:backward": "2", "lanes:both_ways": "1"}, (2, 2)),
+        ({"lanes": "4", "lanes:both_ways": "2"}, (1, 1)),
+        ({"lanes": "5", "lanes:both_ways": "1"}, (2, 2)),
+        ({"lanes": "4"}, (2, 2)),
+    ],
+)
+def test_two_way_lanes_leave_out_the_centre_turn_lane(tags, expected):
+    from afford.osm import tags as osm_tags
+
+    assert osm_tags.lanes_by_direction(tags, 0) == expected
+
+
+def test_one_way_lanes_prefer_the_legal_direction_tag():
+    from afford.osm import tags as osm_tags
+
+    # a contraflow bus lane: counted in lanes, tagged as the other direction's (SF's Geary St has 4 = 3 + 1)
+    bus = {"oneway": "yes", "lanes": "3", "lanes:forward": "2", "lanes:backward": "1", "oneway:bus": "no"}
+    assert osm_tags.lanes_by_direction(bus, 1) == (2, osm_tags.LANES_ZERO)
+    rev = {"oneway": "-1", "lanes": "3", "lanes:forward": "1", "lanes:backward": "2"}
+    assert osm_tags.lanes_by_direction(rev, -1) == (osm_tags.LANES_ZERO, 2)
+    assert osm_tags.lanes_by_direction({"lanes": "2"}, 1) == (2, osm_tags.LANES_ZERO)
+    assert osm_tags.lanes_by_direction({"lanes": "2", "lanes:forward": "x"}, 1) == (2, osm_tags.LANES_ZERO)
+
+
+def test_tag_values_the_wiki_documents():
+    from afford.osm import tags as osm_tags
+
+    assert osm_tags.bike_lane({"cycleway": "share_busway"})
+    assert osm_tags.bike_lane({"cycleway:right": "opposite_share_busway"})
+    assert osm_tags.bike_lane({"cycleway:left": "Lane"})
+    assert not osm_tags.bike_lane({"cycleway": "shared_lane"})
+    # time-dependent one-ways are two-way, also where the road class would imply one-way
+    assert osm_tags.oneway({"oneway": "reversible", "highway": "motorway"}) == 0
+    assert osm_tags.oneway({"oneway": "alternating", "junction": "roundabout"}) == 0
+    assert osm_tags.oneway({"highway": "motorway"}) == 1
+    assert osm_tags.parse_lanes("\u00b2") == osm_tags.LANES_UNPARSABLE  # isdigit() is true, int() refuses it
+
+
+def test_negative_ids_of_unsaved_josm_objects_are_read(tmp_path):
+    xml = """<?xml version="1.0" encoding="UTF-8"?>
+<osm version="0.6" generator="JOSM">
+  <node id="-101" action="modify" visible="true" lat="60.0" lon="5.0"/>
+  <node id="-102" action="modify" visible="true" lat="60.001" lon="5.0"/>
+  <node id="7" visible="true" lat="60.002" lon="5.0"/>
+  <way id="-201" action="modify" visible="true"><nd ref="-101"/><nd ref="-102"/><nd ref="7"/>
+    <tag k="highway" v="residential"/></way>
+</osm>
+"""
+    path = tmp_path / "josm.osm"
+    path.write_text(xml, encoding="utf-8")
+    data = read_osm(path)
+    assert data.roads.ids.tolist() == [-201]
+    assert data.roads.node_ids.tolist() == [-101, -102, 7]
+    assert data.roads.lat.tolist() == pytest.approx([60.0, 60.001, 60.002])
+    net = RoadNetwork.from_file(path)
+    assert net.edge_length_m.sum() == pytest.approx(222.6, abs=0.5)
+
+
+def test_malformed_overpass_node_is_a_clear_error(tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text('{"elements": [{"type": "node", "id": 1, "lat": null, "lon": 5.0}]}', encoding="utf-8")
+    with pytest.raises(InputError, match=r"malformed node element #0"):
+        read_osm(path)

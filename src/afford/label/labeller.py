@@ -269,6 +269,8 @@ def _label_matched(network, cfg, idx, seg, t, x, y, heading_all, travel_all, has
     legal_angle = np.abs(heading_angle)
     near_junction = np.zeros(len(idx), dtype=bool)
     pj, nodes = network.junctions_near(px, py, cfg.junction_radius_m)
+    if len(pj):  # only junctions of this road: not one under a bridge, or beside it on another level
+        pj, nodes = _junctions_of_road(network, pj, nodes, edge[pj], way[pj])
     if len(pj):
         near_junction[pj] = True
         counts = network.node_out_offsets[nodes + 1] - network.node_out_offsets[nodes]
@@ -401,6 +403,25 @@ def _capsule_interval(ox, oy, dx, dy, a, b, r, length):
 
 
 # ---------------------------------------------------------------------- plumbing
+def _junctions_of_road(
+    network: RoadNetwork, pj: np.ndarray, nodes: np.ndarray, edge: np.ndarray, way: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Keep (view, junction) pairs where the junction belongs to the view's road.
+
+    A junction counts if a walk along the matched edge reaches it first (either
+    direction), or if one of its roads is on the matched way's level: a junction
+    5 m from a bridge's camera in plan, but under it, is not the junction it stands in.
+    """
+    reached = (nodes == network.dir_walk_node[2 * edge]) | (nodes == network.dir_walk_node[2 * edge + 1])
+    counts = network.node_out_offsets[nodes + 1] - network.node_out_offsets[nodes]
+    pair = np.repeat(np.arange(len(pj)), counts)
+    out_edge = network.node_out_dir[_csr_positions(network.node_out_offsets[nodes], counts)] // 2
+    same_level = np.zeros(len(pj), dtype=bool)
+    same_level[pair[network.way_level[network.edge_way[out_edge]] == network.way_level[way[pair]]]] = True
+    keep = reached | same_level
+    return pj[keep], nodes[keep]
+
+
 def _csr_positions(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Flat positions ``starts[i] + 0..counts[i]-1`` for all ``i``, concatenated."""
     total = int(counts.sum())

@@ -152,6 +152,9 @@ def _read_with_osmium(path: Path) -> OsmData:
     if path.stat().st_size == 0:
         raise InputError("file is empty", path=path)
     roads, buildings = _WayCollector(), _WayCollector()
+    # libosmium's node location index holds positive ids only; files edited in JOSM (and many
+    # hand-made test maps) give unsaved objects negative ids: those ways wait for a second pass.
+    waiting: list[tuple[str, int, dict[str, str], list[int]]] = []
     try:
         processor = (
             osmium.FileProcessor(str(path), osmium.osm.NODE | osmium.osm.WAY)
@@ -166,12 +169,31 @@ def _read_with_osmium(path: Path) -> OsmData:
             kind = _kind(tags, closed)
             if kind is None:
                 continue
+            if any(n.ref < 0 for n in refs):
+                waiting.append((kind, way.id, tags, [n.ref for n in refs]))
+                continue
             nodes = [(n.ref, n.location.lat, n.location.lon) for n in refs if n.location.valid()]
             (roads if kind == "road" else buildings).add(way.id, tags, nodes)
+        if waiting:
+            coords = _node_coords(path, {r for *_, refs in waiting for r in refs})
+            for kind, way_id, tags, refs in waiting:
+                nodes = [(r, *coords[r]) for r in refs if r in coords]
+                (roads if kind == "road" else buildings).add(way_id, tags, nodes)
     except RuntimeError as exc:  # pyosmium reports every parse failure as RuntimeError
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"cannot read OSM data (truncated or corrupt?): {message}", path=path) from None
     return OsmData(roads=roads.freeze(), buildings=buildings.freeze(), path=path)
+
+
+def _node_coords(path: Path, wanted: set[int]) -> dict[int, tuple[float, float]]:
+    """``{id: (lat, lon)}`` of the nodes in ``wanted`` (a pass over the file's nodes)."""
+    import osmium
+
+    coords: dict[int, tuple[float, float]] = {}
+    for node in osmium.FileProcessor(str(path), osmium.osm.NODE):
+        if node.id in wanted and node.location.valid():
+            coords[node.id] = (node.location.lat, node.location.lon)
+    return coords
 
 
 def _read_overpass_json(path: Path) -> OsmData:
@@ -198,9 +220,12 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
         raise InputError(f"Overpass reported an error: {remark.strip()}", path=path)
     elements = doc["elements"]
     coords: dict[int, tuple[float, float]] = {}
-    for el in elements:
+    for index, el in enumerate(elements):
         if isinstance(el, dict) and el.get("type") == "node" and "lat" in el and "lon" in el:
-            coords[int(el["id"])] = (float(el["lat"]), float(el["lon"]))
+            try:
+                coords[int(el["id"])] = (float(el["lat"]), float(el["lon"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise InputError(f"malformed node element #{index} ({exc!r})", path=path) from None
     roads, buildings = _WayCollector(), _WayCollector()
     for index, el in enumerate(elements):
         if not isinstance(el, dict) or el.get("type") != "way":

@@ -12,12 +12,17 @@ from collections.abc import Mapping
 ONEWAY_FORWARD = frozenset({"yes", "true", "1"})
 ONEWAY_REVERSE = frozenset({"-1", "reverse"})
 ONEWAY_NO = frozenset({"no", "false", "0"})
+#: time-dependent oneway values: legal both ways over a day, so two-way (also on motorways).
+ONEWAY_TIMED = frozenset({"reversible", "alternating"})
 #: junction values that imply one-way traffic (OSM: roundabouts and circular junctions).
 ONEWAY_JUNCTIONS = frozenset({"roundabout", "circular"})
 #: highway classes that imply one-way traffic.
 ONEWAY_HIGHWAYS = frozenset({"motorway"})
 #: cycleway values that count as a bike lane on the road.
-BIKE_LANE_VALUES = frozenset({"lane", "opposite_lane", "track", "opposite_track", "shared_busway"})
+BIKE_LANE_VALUES = frozenset({
+    "lane", "opposite_lane", "track", "opposite_track", "share_busway", "opposite_share_busway",
+    "shared_busway",  # a common misspelling of share_busway, kept
+})
 BIKE_LANE_KEYS = ("cycleway", "cycleway:both", "cycleway:left", "cycleway:right")
 
 #: Lane-count codes for "unknown", with the reason each stands for.
@@ -33,14 +38,15 @@ def oneway(tags: Mapping[str, str]) -> int:
     ``oneway=yes|true|1`` is +1 and ``oneway=-1`` (or ``reverse``) is -1;
     ``junction=roundabout`` and ``highway=motorway`` imply +1 unless an explicit
     ``oneway=no`` overrides them. Time-dependent values (``reversible``,
-    ``alternating``) count as two-way.
+    ``alternating``) count as two-way, also where the road would imply one-way
+    (reversible express lanes are mostly motorways).
     """
     value = tags.get("oneway", "").strip().lower()
     if value in ONEWAY_FORWARD:
         return 1
     if value in ONEWAY_REVERSE:
         return -1
-    if value in ONEWAY_NO:
+    if value in ONEWAY_NO or value in ONEWAY_TIMED:
         return 0
     if tags.get("junction", "") in ONEWAY_JUNCTIONS or tags.get("highway", "") in ONEWAY_HIGHWAYS:
         return 1
@@ -71,7 +77,7 @@ def parse_lanes(value: str | None) -> int:
     if value is None:
         return LANES_UNTAGGED
     text = value.strip()
-    if not text.isdigit():
+    if not (text.isascii() and text.isdigit()):  # str.isdigit() also takes '²', which int() refuses
         return LANES_UNPARSABLE
     n = int(text)
     return n if n > 0 else LANES_ZERO
@@ -80,14 +86,23 @@ def parse_lanes(value: str | None) -> int:
 def lanes_by_direction(tags: Mapping[str, str], oneway_dir: int) -> tuple[int, int]:
     """Lanes ``(forward, backward)`` along / against the node order (uncapped, or a negative code).
 
-    One-way roads: ``lanes`` in the legal direction; the other direction has no
-    lanes (code ``LANES_ZERO``, never used because travel there is illegal).
-    Two-way roads: ``lanes:forward`` / ``lanes:backward``; with only one of them,
-    the other is ``lanes`` minus it; with neither, ``lanes // 2`` at least 1.
+    One-way roads: ``lanes:forward`` (``oneway=-1``: ``lanes:backward``) in the
+    legal direction where tagged, else ``lanes`` (a contraflow bus lane is
+    counted in ``lanes`` and tagged as the other direction's); the other
+    direction has no lanes (code ``LANES_ZERO``, never used because travel
+    there is illegal). Two-way roads: ``lanes:forward`` / ``lanes:backward``;
+    with only one of them, the other is ``lanes`` minus it and minus
+    ``lanes:both_ways`` (a centre turn lane, OSM's ``lanes = forward + backward
+    + both_ways``); with neither, half of ``lanes - lanes:both_ways``, at least 1.
     """
     total = parse_lanes(tags.get("lanes"))
     if oneway_dir != 0:
-        return (total, LANES_ZERO) if oneway_dir > 0 else (LANES_ZERO, total)
+        legal = parse_lanes(tags.get("lanes:forward" if oneway_dir > 0 else "lanes:backward"))
+        legal = legal if legal > 0 else total
+        return (legal, LANES_ZERO) if oneway_dir > 0 else (LANES_ZERO, legal)
+    both_ways = parse_lanes(tags.get("lanes:both_ways"))
+    if total > 0 and both_ways > 0:
+        total = max(total - both_ways, 1)
     fwd_tag, bwd_tag = tags.get("lanes:forward"), tags.get("lanes:backward")
     if fwd_tag is None and bwd_tag is None:
         if total < 0:
@@ -119,4 +134,4 @@ def width_m(tags: Mapping[str, str], *, lane_width_m: float, default_width_m: fl
 
 def bike_lane(tags: Mapping[str, str]) -> bool:
     """True if any of ``cycleway``, ``cycleway:both|left|right`` is a lane, track or shared busway."""
-    return any(tags.get(k, "") in BIKE_LANE_VALUES for k in BIKE_LANE_KEYS)
+    return any(tags.get(k, "").strip().lower() in BIKE_LANE_VALUES for k in BIKE_LANE_KEYS)
