@@ -82,7 +82,7 @@ def test_config_round_trip_and_errors():
         SynthConfig.from_dict({**cfg.to_dict(), "bogus": 1})
     with pytest.raises(InputError, match="renderer version 0"):
         SynthConfig.from_dict({**cfg.to_dict(), "renderer_version": 0})
-    with pytest.raises(InputError, match="markings must be one of us, eu, got 'uk'"):
+    with pytest.raises(InputError, match="markings must be one of us, eu, fi, got 'uk'"):
         SynthConfig(markings="uk")
     with pytest.raises(InputError, match="weather must be a non-empty subset"):
         SynthConfig(weather=("rain",))
@@ -312,3 +312,29 @@ def test_config_and_keywords_do_not_mix(maps):
     assert SynthSource(maps["straight"], config=cfg).config == cfg
     with pytest.raises(TypeError, match=r"not both \(got n_panos\)"):
         SynthSource(maps["straight"], config=cfg, n_panos=9)
+
+
+def test_source_key_names_the_road_attributes_not_just_the_geometry(tmp_path):
+    """Same nodes and way ids, another lane tag: other pixels, so other panorama ids (no mixing on resume)."""
+    from afford.synth.source import _source_key
+
+    def network(**tags: str) -> RoadNetwork:
+        b = OsmBuilder()
+        b.node("s", 0, -300), b.node("n", 0, 300)
+        b.way(1, ["s", "n"], highway="primary", **tags)
+        return RoadNetwork.from_file(b.write(tmp_path / f"{len(tags)}_{'_'.join(tags.values())}.osm"))
+
+    cfg = SynthConfig()
+    keys = {_source_key(network(lanes="2"), cfg), _source_key(network(lanes="4"), cfg),
+            _source_key(network(lanes="2", oneway="yes"), cfg), _source_key(network(lanes="2", cycleway="lane"), cfg)}
+    assert len(keys) == 4
+    assert _source_key(network(lanes="2"), cfg) == _source_key(network(lanes="2"), cfg)
+
+
+def test_parked_cars_face_the_legal_direction():
+    from afford.synth.scene import parked_heading_deg
+
+    bearing = np.array([10.0, 10.0, 10.0])
+    oneway = np.array([0, 1, -1])
+    np.testing.assert_array_equal(parked_heading_deg(bearing, 1.0, oneway), [10.0, 10.0, 190.0])
+    np.testing.assert_array_equal(parked_heading_deg(bearing, -1.0, oneway), [190.0, 10.0, 190.0])

@@ -57,5 +57,5 @@ def test_bad_inputs_are_one_line_errors(tiny_map, tmp_path, capsys):
     assert main(["study", "gps-noise", "--osm", str(tiny_map), "--sigmas", "a,b"]) == 2
     assert "--sigmas must be comma-separated numbers" in capsys.readouterr().err
     assert main(["render-sheet", "--osm", str(tiny_map), "--out", str(tmp_path / "x.png"), "--markings", "uk"]) == 2
-    assert "--markings must be eu, us or both" in capsys.readouterr().err
+    assert "--markings must be eu, us, fi or both" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()

@@ -154,3 +154,32 @@ def test_renders_from_a_worker_thread_match(bare):
         there = list(pool.map(lambda _: bare.render_views(i, [10.0, 200.0], size=(48, 48)), range(2)))
     for views in there:
         np.testing.assert_array_equal(here, views)
+
+
+def _yellow_px(img: np.ndarray) -> int:
+    """Pixels of yellow paint (red and green well above blue) in a view's lower half."""
+    c = img[img.shape[0] // 2 + 4 :].astype(np.int64)
+    return int(((c[..., 0] > 120) & (c[..., 1] > 90) & (c[..., 0] - c[..., 2] > 60)).sum())
+
+
+def test_finnish_markings_paint_the_centre_line_yellow(egl, tmp_path):
+    """fi: the line between the two directions is yellow; a one-way road looks as under eu."""
+    b = OsmBuilder()
+    b.node("s", 0, -600), b.node("n", 0, 600)
+    b.way(1, ["s", "n"], highway="primary", lanes="2")  # 1 + 1
+    b.node("s2", 2000, -600), b.node("n2", 2000, 600)
+    b.way(2, ["s2", "n2"], highway="primary", lanes="2", oneway="yes")  # two lanes northbound
+    net = RoadNetwork.from_file(b.write(tmp_path / "roads.osm"))
+    kw = dict(n_panos=40, seed=0, weather=("clear",), gps_sigma_m=0.0, gps_sigma_deg=0.0, heading_jitter_deg=0.0,
+              lateral_jitter_m=0.0, frontage=False, furniture=False, traffic_density=0.0, junction_fraction=0.0,
+              size=(256, 128))  # fmt: skip
+    views = {}
+    for markings in ("eu", "fi"):
+        with SynthSource(net, markings=markings, **kw) as src:
+            mid = np.abs(src.poses.y_m) < 400.0
+            for name, on_way in (("two_way", src.poses.x_m < 1000.0), ("one_way", src.poses.x_m > 1000.0)):
+                i = int(np.flatnonzero(mid & on_way)[0])
+                views[markings, name] = src.render_views(i, [src.poses.heading_deg[i]], size=(160, 160))[0]
+    assert _yellow_px(views["eu", "two_way"]) == 0  # a white dashed centre line
+    assert _yellow_px(views["fi", "two_way"]) > 10  # the same line, yellow
+    np.testing.assert_array_equal(views["eu", "one_way"], views["fi", "one_way"])  # dividers and edges stay white

@@ -59,11 +59,12 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     # 1-2. collect and label: rendered views of real Helsinki roads, labelled from the same OSM map.
     network = RoadNetwork.from_file(osm)
     # Bike lanes are rare on Helsinki's roads (most cycle paths are separate ways): oversample them
-    # so the bike-lane affordance has positives in every split.
-    source = SynthSource(network, n_panos=plan["panoramas"], seed=0, bike_lane_fraction=0.15)
+    # so the bike-lane affordance has positives in every split. Finnish markings: a yellow centre
+    # line between the directions (white, a 1+1 road looks like a two-lane one-way road).
+    source = SynthSource(network, n_panos=plan["panoramas"], seed=0, markings="fi", bike_lane_fraction=0.15)
     data = out / "dataset"
     config = BuildConfig(views_per_pano=plan["views"], seed=0)
-    provenance = {"source": f"synth:{osm.name}?n={plan['panoramas']}&bike_lane_fraction=0.15", "osm": osm.name,
+    provenance = {"source": f"synth:{osm.name}?n={plan['panoramas']}&markings=fi&bike_lane_fraction=0.15", "osm": osm.name,
                   "renderer": {k: v for k, v in source.describe().items() if k != "scene"}}
     with Progress(TextColumn("[bold]render + label"), BarColumn(), MofNCompleteColumn(), TextColumn("panoramas"),
                   TimeElapsedColumn(), console=console) as bar:

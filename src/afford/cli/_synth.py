@@ -98,7 +98,7 @@ def register(app: typer.Typer) -> None:
         n: int = typer.Option(12, "--n", min=1, max=64, help="Number of views."),
         cols: int = typer.Option(4, "--cols", min=1, help="Views per row."),
         seed: int = typer.Option(0, "--seed", help="Seed of scene and poses."),
-        markings: str = typer.Option("eu", "--markings", help="'eu', 'us', or 'both' (alternating views)."),
+        markings: str = typer.Option("eu", "--markings", help="'eu', 'us', 'fi' (Finland: yellow centre lines), or 'both' (eu and us, alternating views)."),
         size: int = typer.Option(227, "--size", min=16, max=1024, help="View side, pixels."),
         candidates: int = typer.Option(400, "--candidates", min=1, help="Poses to choose the views from."),
         weather: str = typer.Option("clear,overcast,fog,dusk", "--weather", help="Weathers, comma-separated."),
@@ -111,9 +111,9 @@ def register(app: typer.Typer) -> None:
         from afford.synth import SynthSource
         from afford.synth.sheet import render_sheet
 
-        styles = {"eu": ["eu"], "us": ["us"], "both": ["eu", "us"]}.get(markings)
+        styles = {"eu": ["eu"], "us": ["us"], "fi": ["fi"], "both": ["eu", "us"]}.get(markings)
         if styles is None:
-            raise InputError(f"--markings must be eu, us or both, got {markings!r}")
+            raise InputError(f"--markings must be eu, us, fi or both, got {markings!r}")
         console = Console(stderr=True)
         path = _map_path(osm)
         with console.status(f"reading {path}"):

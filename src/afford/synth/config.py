@@ -14,8 +14,8 @@ from typing import Any
 from afford._errors import InputError
 
 WEATHERS: tuple[str, ...] = ("clear", "overcast", "fog", "dusk")
-MARKINGS: tuple[str, ...] = ("us", "eu")
-RENDERER_VERSION = 1  # bump when the same config would give different pixels
+MARKINGS: tuple[str, ...] = ("us", "eu", "fi")
+RENDERER_VERSION = 2  # bump when the same config would give different pixels
 
 
 @dataclass(frozen=True)
@@ -29,8 +29,9 @@ class SynthConfig:
     seed
         Seed of the scene (facades, trees, parked cars) and of the poses; equal seeds give equal pixels.
     markings
-        ``"eu"`` (white centre lines) or ``"us"`` (double yellow centre lines on two-way roads,
-        yellow left edge on one-way roads).
+        ``"eu"`` (white centre lines), ``"us"`` (double yellow centre lines on two-way roads,
+        yellow left edge on one-way roads) or ``"fi"`` (Finland's: EU lines, but the centre line
+        between the two directions is yellow, dashed on 1+1 roads; white lane dividers and edges).
     gps_sigma_m
         Standard deviation of the GPS position error **per axis** (east and north independently),
         metres; the radial RMS error is ``sqrt(2)`` times this. Labels are computed at the noisy

@@ -27,6 +27,7 @@ from afford.synth.scene import BUILDING_LAYER, DETAIL_LAYER, Scene, car_mesh
 from afford.synth.textures import bike_stencil, noise_rgba
 
 _NEAR_M = 0.25
+_MARKING_CODE = {"eu": 0.0, "us": 1.0, "fi": 2.0}  # u_params.z in road.frag
 _MAX_FBO_PX = 8192
 # Cube faces in the camera frame (x right, y forward, z up): forward, right, up of each face.
 _FACES = np.array([
@@ -332,7 +333,7 @@ class Renderer:
             vp.T.reshape(-1), np.linalg.inv(vp).T.reshape(-1),
             [cam_xy[0], cam_xy[1], cam_h, cam_h], [*lt.sun_dir, lt.sun_intensity], [*lt.sun_col, 0.0],
             [*lt.ambient, 0.0], [*lt.fog_col, lt.fog_density], [*lt.zenith, lt.cloud_cover], [*lt.horizon, lt.haze],
-            [1.0 if lt.dusk else 0.0, lt.exposure, 1.0 if self.config.markings == "us" else 0.0, self.config.lane_width_m],
+            [1.0 if lt.dusk else 0.0, lt.exposure, _MARKING_CODE[self.config.markings], self.config.lane_width_m],
             [lt.cloud_offset[0], lt.cloud_offset[1], 0.0, 0.0],
         ]  # fmt: skip
         return np.concatenate([np.asarray(r, dtype=np.float64).reshape(-1) for r in rows]).astype("f4").tobytes()

@@ -549,9 +549,19 @@ def _street_furniture(network, layout, rng, road_tree, road_area, footprint_tree
         other = hits[0][hits[1] != e[hits[0]]]
         ok = np.ones(len(x), bool)
         ok[other] = False
-        heading = bearing + np.where(side > 0, 0.0, 180.0) + rng.normal(0, 2.0, len(x))
+        heading = parked_heading_deg(bearing, side, network.way_oneway[network.edge_way[e]]) + rng.normal(0, 2.0, len(x))
         out.append(_cars(x[ok], y[ok], heading[ok], rng))
     return out
+
+
+def parked_heading_deg(bearing_deg: np.ndarray, side: float, oneway: np.ndarray) -> np.ndarray:
+    """Heading of cars parked on ``side`` (+1 right of the node order, -1 left) of edges with ``bearing_deg``.
+
+    They face their side's travel direction (right-hand traffic); on a one-way road both sides face
+    the legal direction (``oneway`` +1 along the node order, -1 against it).
+    """
+    backward = np.where(oneway != 0, oneway < 0, side < 0)
+    return np.asarray(bearing_deg, dtype=np.float64) + np.where(backward, 180.0, 0.0)
 
 
 def _along(network, edges: np.ndarray, rng, gap_min: float, gap_max: float) -> tuple[np.ndarray, np.ndarray]:

@@ -35,7 +35,8 @@ void main() {
         float vb = v_a2.x, vf = v_a2.y, nb = v_a2.z, nf = v_a2.w;
         float bl = v_a3.x, br = v_a3.y;
         float lw = u_params.w;
-        bool us = u_params.z > 0.5;
+        bool us = u_params.z > 0.5 && u_params.z < 1.5;
+        bool fi = u_params.z > 1.5;  // Finland: EU lines, but the centre line between directions is yellow
         bool cross0 = (flags & 1) != 0, cross1 = (flags & 2) != 0;
         float fwv = max(fwidth(v), 1e-4), fwu = max(fwidth(u), 1e-4);
         float rf = vf + nf * lw, rb = vb - nb * lw;  // kerb-side edges of the lane blocks
@@ -74,14 +75,13 @@ void main() {
             if (abs(vf - vb) < 0.01) {
                 if (us) {
                     yellow += (cover(v, vb - 0.1 - LINE, vb - 0.1, fwv) + cover(v, vb + 0.1, vb + 0.1 + LINE, fwv)) * inside;
-                } else if (nf + nb < 2.5) {
-                    white += cover(v, vb - h, vb + h, fwv) * dashed(u, 6.0, 3.0, fwu) * inside;
                 } else {
-                    white += cover(v, vb - h, vb + h, fwv) * inside;
+                    float c1 = cover(v, vb - h, vb + h, fwv) * (nf + nb < 2.5 ? dashed(u, 6.0, 3.0, fwu) : 1.0) * inside;
+                    if (fi) yellow += c1; else white += c1;
                 }
             } else {
                 float c2 = (cover(v, vb, vb + LINE, fwv) + cover(v, vf - LINE, vf, fwv)) * inside;
-                if (us) yellow += c2; else white += c2;
+                if (us || fi) yellow += c2; else white += c2;
             }
         }
         // dashed dividers between lanes of one direction
