@@ -29,3 +29,40 @@ def test_every_command_has_help(path, capsys):
 
 def test_unknown_command_is_a_usage_error(capsys):
     assert main(["no-such-command"]) == 2
+
+
+def test_ctrl_c_is_one_line_and_exit_code_1(monkeypatch, tmp_path, capsys):
+    from afford.osm import RoadNetwork
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(RoadNetwork, "from_file", staticmethod(interrupted))
+    assert main(["osm", "info", str(tmp_path / "map.osm")]) == 1  # typer alone would exit 130 without a word
+    assert capsys.readouterr().err == "afford: interrupted (rerun the same command to resume)\n"
+
+
+@pytest.mark.parametrize("base_url", ["127.0.0.1:9", "localhost:9", "ftp://127.0.0.1:9"])
+def test_fetch_refuses_a_base_url_without_http_scheme(base_url, tmp_path, capsys):
+    assert main(["fetch", "gsv", "--seed", "abc", "--out", str(tmp_path / "o"), "--base-url", base_url]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("afford: error: --base-url ") and "http:// or https://" in err and len(err.splitlines()) == 1
+
+
+def test_fetch_and_build_refuse_an_out_that_is_a_file(tmp_path, capsys):
+    afile = tmp_path / "afile.txt"
+    afile.write_text("x")
+    assert main(["fetch", "gsv", "--seed", "abc", "--out", str(afile), "--base-url", "http://127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"afford: error: {afile}: exists and is not a folder; a crawl writes a folder here, choose another --out\n"
+    (tmp_path / "panos").mkdir()
+    (tmp_path / "panoramas.csv").write_text("pano_id,image,lat,lon,heading_deg\n")
+    (tmp_path / "map.osm").write_text(
+        '<?xml version="1.0"?><osm version="0.6"><node id="1" lat="45.0" lon="7.0"/><node id="2" lat="45.001" lon="7.0"/>'
+        '<way id="10"><nd ref="1"/><nd ref="2"/><tag k="highway" v="residential"/></way></osm>'
+    )
+    code = main(["build-dataset", "--source", str(tmp_path), "--osm", str(tmp_path / "map.osm"), "--out", str(afile)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.splitlines()[-1] == f"afford: error: {afile}: exists and is not a folder; a dataset is a folder, choose another --out"
+    assert afile.read_text() == "x"

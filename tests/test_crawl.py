@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from afford._errors import InputError, NetworkError
+from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
 from afford.imagery.base import PanoLink, Panorama
 from afford.imagery.crawl import (
     SIDECAR_COLUMNS,
@@ -262,6 +262,96 @@ def test_failed_items_are_retried_only_when_asked(tmp_path: Path):
     assert crawl(source, tmp_path, seeds=["g_0_0"]).failed == 1
     report = crawl(source, tmp_path, seeds=["g_0_0"], config=CrawlConfig(retry_failed=True))
     assert (report.done, report.failed) == (3, 0)
+
+
+def test_a_network_failure_is_retried_by_a_plain_rerun_and_the_graph_behind_it_is_reached(tmp_path: Path):
+    class Blip(GraphSource):  # one lookup fails after all its retries, then the service is fine
+        blips = {"g_0_1"}
+
+        def resolve(self, item_id, record=None):
+            if item_id in self.blips:
+                self.blips.discard(item_id)
+                raise NetworkError("Street View failed for x after 5 attempts: timed out after 30 s")
+            return super().resolve(item_id, record)
+
+    chain = build_grid_source(rows=1, cols=6, missing=())  # g_0_0 - g_0_1 - ... - g_0_5: all behind g_0_1
+    first = crawl(Blip(chain.panoramas), tmp_path, seeds=["g_0_0"])
+    assert (first.done, first.failed_by_reason) == (1, {"network": 1})
+    report = crawl(GraphSource(chain.panoramas), tmp_path, seeds=["g_0_0"])  # the same command, no --retry-failed
+    assert (report.done, report.failed, report.pending) == (6, 0, 0)
+    assert [i for i, _ in _state(tmp_path)[1]] == [f"g_0_{c}" for c in range(6)]
+
+
+def test_an_http_status_error_fails_only_its_item_and_the_crawl_goes_on(tmp_path: Path):
+    gone = {"g_0_1", "g_1_0", "g_0_2", "g_1_1", "g_2_0", "g_0_3"}  # the six after the seed: more than the streak
+
+    class Gone(GraphSource):
+        def fetch_jpeg(self, pano):
+            if pano.pano_id in gone:
+                raise HTTPStatusError("Street View answered HTTP 404 for http://x/v1/tile: not found", status_code=404)
+            return super().fetch_jpeg(pano)
+
+    source = Gone(build_grid_source().panoramas)
+    report = crawl(source, tmp_path, seeds=["g_0_0"], config=CrawlConfig(max_network_streak=5))
+    assert report.stopped == "frontier_empty" and report.done == 29 - len(gone)
+    assert report.failed_by_reason == {"http_404": 6, "not_found": 1}
+    fetched = len(source.fetched)
+    again = crawl(source, tmp_path, seeds=["g_0_0"])  # a permanent failure is not retried by a plain rerun
+    assert again.failed_by_reason == {"http_404": 6, "not_found": 1} and len(source.fetched) == fetched
+
+
+def _summary_status(out: Path) -> tuple[str, str | None]:
+    summary = json.loads((out / "crawl.json").read_text())
+    return summary["status"], summary.get("error")
+
+
+def test_crawl_json_says_how_the_run_ended(tmp_path: Path):
+    class Down(GraphSource):
+        def fetch_jpeg(self, pano):
+            raise NetworkError("Street View failed for x after 3 attempts: HTTP 503")
+
+    with pytest.raises(NetworkError):
+        crawl(Down(build_grid_source().panoramas), tmp_path / "down", seeds=["g_0_0"])
+    status, error = _summary_status(tmp_path / "down")
+    assert status == "network_error" and "5 items in a row failed" in error
+
+    def ctrl_c(pid: str, n: int) -> None:
+        if n == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        crawl(build_grid_source(), tmp_path / "int", seeds=["g_0_0"], hooks=CrawlHooks(after_record=ctrl_c))
+    assert _summary_status(tmp_path / "int") == ("interrupted", None)
+    assert json.loads((tmp_path / "int" / "crawl.json").read_text())["counts"]["done"] == 3
+
+    class Refused(GraphSource):
+        def resolve(self, item_id, record=None):
+            raise AuthError("Mapillary rejected the access token; check it (it is not shown here)")
+
+    with pytest.raises(AuthError):
+        crawl(Refused(build_grid_source().panoramas), tmp_path / "auth", seeds=["g_0_0"])
+    assert _summary_status(tmp_path / "auth") == ("error", "Mapillary rejected the access token; check it (it is not shown here)")
+
+    with pytest.raises(Killed):
+        crawl(build_grid_source(), tmp_path / "bug", seeds=["g_0_0"], hooks=CrawlHooks(after_write=lambda pid: _raise(Killed)))
+    assert _summary_status(tmp_path / "bug") == ("error", "Killed")
+
+    assert crawl(build_grid_source(), tmp_path / "bug", seeds=["g_0_0"], config=CrawlConfig(max_panos=4)).stopped == "max_panos"
+    assert _summary_status(tmp_path / "bug") == ("max_panos", None)
+
+
+def _raise(exc: type[BaseException]) -> None:
+    raise exc
+
+
+def test_an_out_folder_that_is_a_file_is_a_clear_error(tmp_path: Path):
+    afile = tmp_path / "afile.txt"
+    afile.write_text("x")
+    with pytest.raises(InputError, match=r"afile.txt: exists and is not a folder; .* choose another --out"):
+        crawl(build_grid_source(), afile, seeds=["g_0_0"])
+    with pytest.raises(InputError, match=r"cannot create the output folder"):
+        crawl(build_grid_source(), afile / "sub", seeds=["g_0_0"])
+    assert afile.read_text() == "x"
 
 
 def test_a_different_crawl_in_the_same_folder_is_refused(tmp_path: Path):

@@ -16,7 +16,13 @@ import pytest
 
 from afford._errors import DataNotFoundError, InputError
 from afford.imagery.base import Panorama, PanoramaSource, is_blank_or_partial
-from afford.imagery.local import LocalFolderSource, detect_format, parse_links, read_panorama_image
+from afford.imagery.local import (
+    LocalFolderSource,
+    detect_format,
+    jpeg_end,
+    parse_links,
+    read_panorama_image,
+)
 
 
 def _jpeg(path: Path, rgb=(200, 30, 10), size=(64, 32)) -> Path:
@@ -348,6 +354,49 @@ def test_load_image_errors_name_the_file(tmp_path):
     (pano,) = LocalFolderSource(root)
     with pytest.raises(InputError, match=r"cut\.jpg: truncated JPEG"):
         pano.load_image()
+
+
+def _encoded(progressive: bool, *, restarts: int = 0) -> bytes:
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (128, 256, 3), dtype=np.uint8), (5, 5), 0)
+    params = [cv2.IMWRITE_JPEG_QUALITY, 90, cv2.IMWRITE_JPEG_PROGRESSIVE, int(progressive),
+              cv2.IMWRITE_JPEG_RST_INTERVAL, restarts]
+    ok, buf = cv2.imencode(".jpg", img, params)
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.mark.parametrize("progressive, restarts", [(False, 0), (False, 2), (True, 0)], ids=["baseline", "restarts", "progressive"])
+def test_jpegs_cut_short_are_refused_wherever_they_are_cut(tmp_path, progressive, restarts):
+    data = _encoded(progressive, restarts=restarts)
+    assert jpeg_end(data) == len(data)
+    assert read_panorama_image(_write(tmp_path / "whole.jpg", data)).shape == (128, 256, 3)
+    # every cut, and a read for a spread of them (headers, first scan, later scans, the last bytes)
+    assert [n for n in range(len(data)) if jpeg_end(data[:n]) is not None] == []
+    for n in (2, 300, 700, len(data) // 3, len(data) // 2, 2 * len(data) // 3, len(data) - 100, len(data) - 2, len(data) - 1):
+        with pytest.raises(InputError, match=r"cut\.jpg: truncated JPEG"):
+            read_panorama_image(_write(tmp_path / "cut.jpg", data[:n]))
+
+
+def _write(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path
+
+
+def test_a_complete_jpeg_with_a_camera_trailer_is_read(tmp_path):
+    data = _encoded(False)
+    rng = np.random.default_rng(4)
+    trailer = b"INSTA360 trailer " + rng.integers(0, 256, 4096, dtype=np.uint8).tobytes() + b"\xff\xda\x00\x10gyro"
+    expected = read_panorama_image(_write(tmp_path / "plain.jpg", data))
+    assert jpeg_end(data + trailer) == len(data)
+    assert np.array_equal(read_panorama_image(_write(tmp_path / "trailer.jpg", data + trailer)), expected)
+    # an EXIF-style thumbnail (a whole JPEG with its own end marker) inside APP1 does not end the image early
+    thumb = cv2.imencode(".jpg", np.full((8, 16, 3), 100, np.uint8))[1].tobytes()
+    app1 = b"Exif\x00\x00" + thumb
+    with_thumb = data[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + data[2:]
+    assert np.array_equal(read_panorama_image(_write(tmp_path / "thumb.jpg", with_thumb)), expected)
+    with pytest.raises(InputError, match="truncated JPEG"):
+        read_panorama_image(_write(tmp_path / "thumbcut.jpg", with_thumb[: len(with_thumb) - 500]))
 
 
 def test_black_and_partial_panoramas_are_detectable(tmp_path):

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from afford._errors import AuthError, InputError, NetworkError
+from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
 from afford._http import HttpClient, HttpConfig
 from afford.cli import main
 from afford.imagery.crawl import CrawlConfig, CrawlHooks, crawl
@@ -246,11 +246,37 @@ def test_bad_credentials_are_an_auth_error_without_the_token(srv, answer, caplog
     assert srv.count("/images") == 1  # not retried
 
 
-def test_other_api_errors_are_network_errors(srv):
+def test_other_api_errors_are_permanent_http_errors_not_outages(srv):
     srv.route("GET", "/images", json_body={"error": {"message": "bad bbox", "type": "GraphMethodException", "code": 100}},
               status=400)
-    with _source(srv) as ml, pytest.raises(NetworkError, match=r"Mapillary answered HTTP 400 for http://127.0.0.1:\d+/images"):
+    with _source(srv) as ml, pytest.raises(HTTPStatusError, match=r"Mapillary answered HTTP 400 for http://127.0.0.1:\d+/images") as info:
         list(ml.iter_listing())
+    assert info.value.status_code == 400 and not isinstance(info.value, NetworkError)
+    assert srv.count("/images") == 1  # not retried
+
+
+def test_token_files_with_a_bom_and_non_ascii_tokens(srv, tmp_path, capsys, monkeypatch):
+    bom = tmp_path / "token-bom"
+    bom.write_bytes(b"\xef\xbb\xbf" + TOKEN.encode() + b"\r\n")  # as Notepad saves it
+    assert read_token(bom) == TOKEN
+    curly = tmp_path / "token-curly"
+    curly.write_text("MLY|123|s3cr3t\u2019x\n", encoding="utf-8")
+    for call in (lambda: read_token(curly), lambda: read_token(environ={"MAPILLARY_TOKEN": "MLY|123|s3cr3t\u2019x"}),
+                 lambda: MapillarySource(BOX, token="MLY|123|s3cr3t\u00e9x")):
+        with pytest.raises(AuthError, match="not printable ASCII") as info:
+            call()
+        assert "s3cr3t" not in str(info.value)
+
+    FakeMapillary(srv, _points(3))
+    monkeypatch.delenv("MAPILLARY_TOKEN", raising=False)
+    base = ["fetch", "mapillary", "--bbox", "45,7,45.01,7.01", "--base-url", srv.url, "--rate", "0"]
+    assert main([*base, "--out", str(tmp_path / "a"), "--token-file", str(bom)]) == 0
+    assert (tmp_path / "a" / "panoramas.csv").is_file()
+    capsys.readouterr()
+    monkeypatch.setenv("MAPILLARY_TOKEN", "MLY|123|s3cr3t\u2019x")
+    assert main([*base, "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("afford: error: MAPILLARY_TOKEN: ") and len(err.strip().splitlines()) == 1 and "s3cr3t" not in err
 
 
 # ----------------------------------------------------------------------------- downloading
@@ -339,3 +365,22 @@ def test_expired_thumbnail_urls_are_refreshed_and_partial_panoramas_refused(srv,
         pano = next(p for p in ml if p.pano_id == panos[1])
         with pytest.raises(InputError, match="twice as wide as high"):
             pano.load_image()
+
+
+def test_a_thumbnail_url_that_is_gone_is_refreshed_and_a_missing_image_fails_alone(srv, tmp_path):
+    items = _points(6)
+    fake = FakeMapillary(srv, items)
+    panos = [it["id"] for it in items if it["is_pano"]]
+    thumb = fake._thumb
+
+    def gone(request):  # the CDN answers 410 / 404 for the listed (old) URLs of two images
+        if request.param("oh") != "fresh" and request.param("id") in panos[:2]:
+            return Response(410 if request.param("id") == panos[0] else 404, b"gone")
+        return thumb(request)
+
+    srv.route("GET", "/thumb", gone)
+    srv.route("GET", f"/{panos[1]}", body=b'{"error": "no such image"}', status=404)  # and one is gone for good
+    with _source(srv, panos_only=True) as ml:
+        report = crawl(ml, tmp_path, seeds=ml.seeder(), job={"j": 3}, config=CrawlConfig(follow_links=False))
+    assert report.failed_by_reason == {"no_thumbnail": 1} and report.done == len(panos) - 1
+    assert srv.count(f"/{panos[0]}") == 1 and (tmp_path / "panos" / f"{panos[0]}.jpg").is_file()

@@ -51,3 +51,22 @@ class NetworkError(AffordError, ConnectionError):
 
 class AuthError(AffordError, PermissionError):
     """An online service rejected the credentials (the token itself is never printed)."""
+
+
+class HTTPStatusError(AffordError, LookupError):
+    """An online service answered a permanent HTTP error (404, 410, 400...): retrying will not help.
+
+    Not a :class:`NetworkError`: the service is up and said no to this one
+    request, so a crawl records the item as failed (``http_404``) and goes on.
+
+    Parameters
+    ----------
+    message
+        The one-line description (the URL in it carries no query string).
+    status_code
+        The HTTP status the service answered.
+    """
+
+    def __init__(self, message: str, *, status_code: int):
+        self.status_code = status_code
+        super().__init__(message)

@@ -1,25 +1,30 @@
 """One careful HTTP client for every online service afford talks to.
 
 Retries with exponential backoff and full jitter on timeouts, dropped or
-truncated connections, 429 (honouring ``Retry-After``) and 5xx; a request-rate
-limit; credentials rejected (401/403) become :class:`AuthError` at once, and a
+truncated connections, bodies that do not decode (a corrupt gzip stream), 429
+(honouring ``Retry-After``) and 5xx; a request-rate limit; credentials rejected
+(401/403) become :class:`AuthError` at once, another 4xx becomes
+:class:`HTTPStatusError` at once (permanent: not a network problem), and a
 service that cannot be reached becomes :class:`NetworkError` with one line that
-says so. Secrets passed in ``params`` or ``headers`` are never part of an error
-message.
+says so. A URL that is not ``http(s)://`` is an :class:`InputError`. Secrets
+passed in ``params`` or ``headers`` are never part of an error message.
 """
 
 from __future__ import annotations
 
+import math
 import random
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from datetime import UTC, datetime
+from email.utils import parsedate_to_datetime
 from typing import Any
 
 import httpx
 
-from afford._errors import AuthError, NetworkError
+from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
 
 RETRY_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
 _SECRET_KEYS = ("access_token", "token", "key", "authorization", "api_key")
@@ -32,13 +37,17 @@ class HttpConfig:
     Attributes
     ----------
     timeout_s
-        Connect and read timeout of one attempt, seconds.
+        Limit on one request attempt, seconds: from sending the request to the
+        last byte of the body (checked between the chunks of the body; a single
+        wait for the server is limited to it as well). An attempt that runs
+        past it is retried like any timeout.
     retries
         Further attempts after the first one fails for a transient reason.
     backoff_s
         Base delay; attempt ``k`` waits a random time in ``[0, backoff_s * 2**k]``.
     max_backoff_s
-        Upper bound on a single wait (also caps ``Retry-After``).
+        Upper bound on a single wait (also caps ``Retry-After``, which may be
+        seconds or an HTTP date; a negative or unreadable one is ignored).
     rate_per_s
         Most requests started per second (0: unlimited).
     user_agent
@@ -115,13 +124,19 @@ class HttpClient:
             self._sleep(start - now)
 
     def _backoff(self, attempt: int, retry_after: str | None) -> float:
-        if retry_after is not None:
-            try:
-                return min(float(retry_after), self.config.max_backoff_s)
-            except ValueError:
-                pass
+        wait = _retry_after_s(retry_after)
+        if wait is not None:
+            return min(wait, self.config.max_backoff_s)
         cap = min(self.config.backoff_s * (2**attempt), self.config.max_backoff_s)
         return random.uniform(0.0, cap)
+
+    def _attempt(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
+        """One attempt: the response with its whole body read within ``config.timeout_s``."""
+        deadline = time.monotonic() + self.config.timeout_s
+        with self._client.stream(method, url, **kwargs) as response:
+            response.stream = _DeadlineStream(response.stream, deadline, response.request)
+            response.read()
+        return response
 
     def request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
         """Send a request; return a 2xx response with its body fully read.
@@ -130,26 +145,35 @@ class HttpClient:
         ------
         AuthError
             On 401 or 403.
+        HTTPStatusError
+            On another 4xx (except 408, 425 and 429, which are retried): the
+            service is up but refuses this request for good.
         NetworkError
             When the service stays unreachable or keeps failing after
-            ``config.retries`` retries, or answers with another 4xx.
+            ``config.retries`` retries.
+        InputError
+            When ``url`` is not an ``http://`` or ``https://`` URL.
         """
         where = _redact(url)
         last_problem = "no attempt made"
         for attempt in range(self.config.retries + 1):
             self._wait_for_rate()
+            retry_after = None
             try:
-                response = self._client.request(method, url, **kwargs)
-                response.read()
+                response = self._attempt(method, url, **kwargs)
             except httpx.TimeoutException:
                 last_problem = f"timed out after {self.config.timeout_s:g} s"
-                retry_after = None
-            except (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError) as exc:
-                last_problem = f"connection broke off ({type(exc).__name__})"
-                retry_after = None
             except httpx.ConnectError:
                 last_problem = "cannot connect (offline, or the host is down)"
-                retry_after = None
+            except (httpx.UnsupportedProtocol, httpx.InvalidURL) as exc:
+                raise InputError(f"{self.service}: {where!r} is not a usable URL ({exc}); "
+                                 "it needs http:// or https:// and a host") from None
+            except (httpx.RemoteProtocolError, httpx.NetworkError) as exc:
+                last_problem = f"connection broke off ({type(exc).__name__})"
+            except httpx.DecodingError:
+                last_problem = "the body did not decode (corrupt compressed data)"
+            except httpx.HTTPError as exc:  # proxy errors, too many redirects...: retrying will not help
+                raise NetworkError(f"{self.service} failed for {where}: {type(exc).__name__}: {exc}") from None
             else:
                 if response.status_code in (401, 403) or (
                     not response.is_success and self._is_auth_failure is not None and self._is_auth_failure(response)
@@ -161,10 +185,10 @@ class HttpClient:
                 if response.is_success:
                     return response
                 if response.status_code not in RETRY_STATUS:
-                    raise NetworkError(
-                        f"{self.service} answered HTTP {response.status_code} for {where}: "
-                        f"{_snippet(response)}"
-                    )
+                    message = f"{self.service} answered HTTP {response.status_code} for {where}: {_snippet(response)}"
+                    if 400 <= response.status_code < 500:
+                        raise HTTPStatusError(message, status_code=response.status_code)
+                    raise NetworkError(message)
                 last_problem = f"HTTP {response.status_code}"
                 retry_after = response.headers.get("Retry-After")
             if attempt < self.config.retries:
@@ -178,6 +202,55 @@ class HttpClient:
 
     def post(self, url: str, **kwargs: Any) -> httpx.Response:
         return self.request("POST", url, **kwargs)
+
+
+class _DeadlineStream(httpx.SyncByteStream):
+    """A response body that raises :class:`httpx.ReadTimeout` once ``deadline`` (monotonic) has passed.
+
+    Each read is bounded by the client's read timeout; this bounds the whole
+    body, so a server that drips a byte at a time cannot hold an attempt forever.
+    """
+
+    def __init__(self, inner: httpx.SyncByteStream, deadline: float, request: httpx.Request) -> None:
+        self._inner = inner
+        self._deadline = deadline
+        self._request = request
+
+    def __iter__(self) -> Iterator[bytes]:
+        self._check()
+        for chunk in self._inner:
+            self._check()
+            yield chunk
+
+    def _check(self) -> None:
+        if time.monotonic() > self._deadline:
+            raise httpx.ReadTimeout("the attempt ran past its time limit", request=self._request)
+
+    def close(self) -> None:
+        self._inner.close()
+
+
+def _retry_after_s(value: str | None, *, now: datetime | None = None) -> float | None:
+    """Seconds to wait from a ``Retry-After`` header (seconds or an HTTP date), or ``None`` to ignore it.
+
+    A date in the past gives 0; a negative, non-finite or unreadable value is ignored.
+    """
+    if value is None:
+        return None
+    text = value.strip()
+    try:
+        seconds = float(text)
+    except ValueError:
+        try:
+            when = parsedate_to_datetime(text)
+        except (TypeError, ValueError, IndexError, OverflowError):
+            return None
+        if when.tzinfo is None:  # "-0000": UTC by RFC 5322
+            when = when.replace(tzinfo=UTC)
+        seconds = max(0.0, (when - (now or datetime.now(UTC))).total_seconds())
+    if not math.isfinite(seconds) or seconds < 0:
+        return None
+    return seconds
 
 
 def _redact(url: str) -> str:

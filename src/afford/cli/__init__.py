@@ -2,7 +2,8 @@
 
 Each group of commands lives in its own private module with a ``register(app)``
 function; this module only assembles them and turns input errors into one line
-on stderr with exit code 2. Bugs keep their traceback.
+on stderr with exit code 2, and Ctrl-C into one line with exit code 1. Bugs
+keep their traceback.
 """
 
 from __future__ import annotations
@@ -54,20 +55,38 @@ for _module in (_osm, _label, _imagery, _dataset, _train, _evaluate, _synth, _de
     _module.register(app)
 
 
+INTERRUPTED = "afford: interrupted (rerun the same command to resume)"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; return the exit code (0 ok, 1 interrupted, 2 bad input or usage)."""
     try:
         app(args=argv, prog_name="afford")
     except SystemExit as exc:  # typer/click exit normally through SystemExit
+        if _caused_by_interrupt(exc):  # typer turns Ctrl-C into exit 130 without a word
+            print(INTERRUPTED, file=sys.stderr)
+            return 1
         code = exc.code
         return code if isinstance(code, int) else (0 if code is None else 1)
     except KeyboardInterrupt:
-        print("afford: interrupted (rerun the same command to resume)", file=sys.stderr)
+        print(INTERRUPTED, file=sys.stderr)
         return 1
     except AffordError as exc:
         print(f"afford: error: {exc}", file=sys.stderr)
         return 2
     return 0
+
+
+def _caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is among the causes of ``exc`` (typer raises ``Exit(130) from`` it)."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, KeyboardInterrupt):
+            return True
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return False
 
 
 def run() -> None:  # pragma: no cover - console entry point

@@ -27,6 +27,21 @@ def _latlon(text: str) -> tuple[float, float]:
     return lat, lon
 
 
+def _base_url(text: str | None) -> str | None:
+    """``--base-url`` checked: an ``http://`` or ``https://`` origin with a host."""
+    from urllib.parse import urlsplit
+
+    from afford._errors import InputError
+
+    if text is None:
+        return None
+    parts = urlsplit(text)
+    if parts.scheme not in ("http", "https") or not parts.netloc:
+        raise InputError(f"--base-url {text!r} is not an http:// or https:// URL with a host "
+                         "(e.g. http://127.0.0.1:8080)")
+    return text
+
+
 def _http_config(rate: float, timeout: float, retries: int) -> Any:
     from afford._errors import InputError
     from afford._http import HttpConfig
@@ -67,6 +82,9 @@ def _summary(report: CrawlReport) -> None:
         f"failed {report.failed} ({reasons}), queued {report.pending}; stopped: {report.stopped}; "
         f"list: {report.out_dir / SIDECAR_FILE}"
     )
+    if report.failed_by_reason.get("network"):
+        Console().print(f"{report.failed_by_reason['network']} failed for network reasons: "
+                        "rerun the same command to retry them")
 
 
 @fetch_app.command("gsv")
@@ -78,7 +96,7 @@ def fetch_gsv(
     zoom: int = typer.Option(1, "--zoom", help="Tile level 0-5 (1: 832 or 1024 px wide, enough for 227 px crops)."),
     rate: float = typer.Option(5.0, "--rate", help="Most requests per second (metadata and tiles together; 0: no limit)."),
     radius: float = typer.Option(50.0, "--radius", help="Search radius of --near, metres."),
-    timeout: float = typer.Option(30.0, "--timeout", help="Timeout of one request attempt, seconds."),
+    timeout: float = typer.Option(30.0, "--timeout", help="Limit on one request attempt, seconds, from sending it to the last byte of the answer."),
     retries: int = typer.Option(4, "--retries", help="Retries of a request after a timeout, 429 or 5xx."),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Retry panoramas that failed in earlier runs."),
     third_party: bool = typer.Option(False, "--include-third-party", help="Also accept user-contributed panoramas."),
@@ -98,7 +116,8 @@ def fetch_gsv(
         raise InputError("give exactly one of --seed PANO_ID and --near LAT,LON")
     latlon = None if near is None else _latlon(near)
     sv_config = StreetViewConfig(zoom=zoom, radius_m=radius, include_third_party=third_party)
-    with StreetViewSource(config=sv_config, http=_http_config(rate, timeout, retries), base_url=base_url) as source:
+    http = _http_config(rate, timeout, retries)
+    with StreetViewSource(config=sv_config, http=http, base_url=_base_url(base_url)) as source:
         job = {"source": source.name, "seed": seed, "near": None if latlon is None else list(latlon), **source.identity()}
         if seed is not None:
             seeds: Any = [seed]
@@ -122,7 +141,7 @@ def fetch_mapillary(
     max_images: int = typer.Option(None, "--max", help="Stop after this many saved images (default: all in the box)."),
     token_file: Path = typer.Option(None, "--token-file", help="File holding the access token (else $MAPILLARY_TOKEN)."),
     rate: float = typer.Option(10.0, "--rate", help="Most requests per second (0: no limit)."),
-    timeout: float = typer.Option(30.0, "--timeout", help="Timeout of one request attempt, seconds."),
+    timeout: float = typer.Option(30.0, "--timeout", help="Limit on one request attempt, seconds, from sending it to the last byte of the answer."),
     retries: int = typer.Option(4, "--retries", help="Retries of a request after a timeout, 429 or 5xx."),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Retry images that failed in earlier runs."),
     page_limit: int = typer.Option(2000, "--page-limit", help="Images per listing request (Mapillary allows 2000)."),
@@ -147,7 +166,7 @@ def fetch_mapillary(
     token = read_token(token_file)
     ml_config = MapillaryConfig(page_limit=page_limit, panos_only=panos_only)
     http = _http_config(rate, timeout, retries)
-    with MapillarySource(box, token=token, config=ml_config, http=http, base_url=base_url or API_BASE) as source:
+    with MapillarySource(box, token=token, config=ml_config, http=http, base_url=_base_url(base_url) or API_BASE) as source:
         job = {"source": source.name, **source.identity()}
         config = CrawlConfig(max_panos=max_images, follow_links=False, retry_failed=retry_failed)
         report = _run(source, out, seeds=source.seeder(), job=job, config=config)

@@ -15,7 +15,7 @@ def fetch(
     out: Path = typer.Option(..., "--out", help="Output .json or .json.gz (Overpass JSON)."),
     url: str | None = typer.Option(None, "--url", help="Overpass interpreter URL (default: $AFFORD_OVERPASS_URL or overpass-api.de)."),
     cache_dir: Path | None = typer.Option(None, "--cache-dir", help="Cache folder (default: $AFFORD_CACHE_DIR/overpass or ~/.cache/afford/overpass)."),
-    timeout_s: float = typer.Option(200.0, "--timeout", help="Seconds to wait for one answer."),
+    timeout_s: float = typer.Option(200.0, "--timeout", help="Limit on one request attempt, seconds: the server's query time and the download together."),
     retries: int = typer.Option(4, "--retries", help="Further attempts after a transient failure."),
 ) -> None:
     """Download every highway and building way in a bounding box from the Overpass API (cached on disk)."""

@@ -242,6 +242,8 @@ def _read_ids(path: Path) -> list[str] | None:
 
 def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
     """Check ``out`` against ``meta``; return ``new``, ``resume`` or ``complete``."""
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder; a dataset is a folder, choose another --out", path=out)
     info = out / "dataset.json"
     if info.is_file():
         try:

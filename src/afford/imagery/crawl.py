@@ -13,7 +13,14 @@ Every item is saved as ``DIR/panos/<id>.jpg`` (360 panoramas) or
 
 State lives in ``DIR/crawl_state.sqlite``: one row per known id with its BFS
 level, discovery order, status (``pending``/``done``/``failed`` with a reason)
-and sidecar record. SQLite rather than a JSON file because a country-scale
+and sidecar record. A failure for network reasons (``network: ...``, the
+service kept failing after every retry) is not the item's fault: every run
+starts by putting such items back in the frontier, so a plain rerun retries
+them and reaches the panoramas behind them. Failures that are the item's own
+(``not_found``, ``http_404``, ``blank_or_partial``...) stay failed unless
+``retry_failed`` is set. ``DIR/crawl.json`` says how the last run ended
+(``status``: ``running``, ``frontier_empty``, ``max_panos``, ``interrupted``,
+``network_error`` or ``error``). SQLite rather than a JSON file because a country-scale
 crawl has millions of ids: a JSON state would be rewritten whole after every
 panorama (quadratic), while SQLite updates one row per panorama in a
 transaction that a kill cannot tear. The BFS frontier is simply the pending
@@ -46,7 +53,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from afford._errors import InputError, NetworkError
+from afford._errors import AffordError, HTTPStatusError, InputError, NetworkError
 from afford._io import atomic_open, write_bytes_atomic, write_json_atomic
 from afford.imagery.base import (
     PanoLink,
@@ -110,10 +117,13 @@ class CrawlConfig:
     follow_links
         Enqueue each item's links (BFS). ``False`` downloads only the seeds.
     retry_failed
-        Put items that failed in an earlier run back in the frontier first.
+        Put every item that failed in an earlier run back in the frontier first
+        (items that failed for network reasons always are).
     max_network_streak
         After this many items in a row fail for network reasons, stop (they are
         put back as pending, so a rerun retries them): the service is down.
+        Fewer are recorded as failed with reason ``network`` and retried by the
+        next run.
     sidecar_every_s
         Rewrite the sidecar CSVs at least this often (seconds) while crawling,
         and always at the end; the state file is the truth in between.
@@ -165,7 +175,7 @@ class CrawlReport:
     failed_by_reason: Mapping[str, int]
     downloaded: int  # images fetched in this run
     verified_existing: int  # images found on disk unrecorded (an earlier kill) and recorded
-    stopped: str  # "max_panos", "frontier_empty"
+    stopped: str  # "max_panos", "frontier_empty" (a run that raised records interrupted/network_error/error in crawl.json)
 
 
 # --------------------------------------------------------------------- state file
@@ -197,7 +207,13 @@ class CrawlState:
         self._counts = {"pending": 0, "done": 0, "failed": 0}
 
     def __enter__(self) -> CrawlState:
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise InputError("exists and is not a folder; a crawl writes a folder here, choose another --out",
+                             path=self.out_dir)
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create the output folder ({exc.strerror or exc})", path=self.out_dir) from None
         self._lock_fd = os.open(self.out_dir / ".crawl.lock", os.O_CREAT | os.O_RDWR, 0o644)
         try:
             fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -342,8 +358,18 @@ class CrawlState:
             self._counts["failed"] -= n
             self._counts["pending"] += n
 
-    def requeue_failed(self) -> int:
-        n = self.db.execute("UPDATE items SET status = 'pending', reason = NULL WHERE status = 'failed'").rowcount
+    def requeue_failed(self, *, code: str | None = None) -> int:
+        """Put failed items back in the frontier: all of them, or those whose reason code is ``code``.
+
+        Returns how many were put back. Call inside :meth:`transaction`.
+        """
+        sql = "UPDATE items SET status = 'pending', reason = NULL WHERE status = 'failed'"
+        args: tuple[str, ...] = ()
+        if code is not None:  # the reason's code, as _reason_code reads it: the part before ':'
+            sql += (" AND TRIM(CASE WHEN instr(reason, ':') > 0 THEN substr(reason, 1, instr(reason, ':') - 1)"
+                    " ELSE reason END) = ?")
+            args = (code,)
+        n = self.db.execute(sql, args).rowcount
         self._counts["failed"] -= n
         self._counts["pending"] += n
         return n
@@ -545,7 +571,13 @@ def crawl(
         ``config.max_network_streak`` items in a row failed for network
         reasons; they are pending again, so rerunning resumes.
     InputError
-        ``out_dir`` holds a different crawl, or another crawl is writing it.
+        ``out_dir`` is a file, holds a different crawl, or another crawl is writing it.
+
+    Notes
+    -----
+    Whatever ends the run, ``DIR/crawl.json`` records how (``status``:
+    ``frontier_empty``, ``max_panos``, ``interrupted`` for Ctrl-C,
+    ``network_error``, or ``error`` with the error's one line) and the counts.
     """
     out_dir = Path(out_dir)
     seed_list = None if callable(seeds) else [check_pano_id(s, where="seeds") for s in seeds]
@@ -555,9 +587,8 @@ def crawl(
     with CrawlState(out_dir, job) as state:
         _remove_stale_temps(out_dir)
         write_json_atomic(out_dir / SUMMARY_FILE, {"job": state.job, "config": asdict(config), "status": "running"})
-        if config.retry_failed:
-            with state.transaction():
-                state.requeue_failed()
+        with state.transaction():  # a network failure is no fault of the item's: every run retries it
+            state.requeue_failed(code=None if config.retry_failed else "network")
         refill: Callable[[CrawlState], bool]
         if callable(seeds):
             refill = seeds
@@ -572,6 +603,7 @@ def crawl(
         last_sidecar = time.monotonic()
         sidecar_cost = 0.0
         stopped = "frontier_empty"
+        problem: str | None = None
         try:
             refill(state)
             while True:
@@ -610,15 +642,25 @@ def crawl(
                     write_sidecars(state)
                     last_sidecar = time.monotonic()
                     sidecar_cost = last_sidecar - t0  # a huge crawl rewrites its CSV less often (<10 % of the time)
+        except KeyboardInterrupt:
+            stopped = "interrupted"
+            raise
+        except NetworkError as exc:
+            stopped, problem = "network_error", str(exc)
+            raise
+        except BaseException as exc:
+            # an AffordError's message is meant for the user (no secrets); a bug's may not be
+            stopped, problem = "error", (str(exc) if isinstance(exc, AffordError) else type(exc).__name__)
+            raise
         finally:
             write_sidecars(state)
             counts = state.counts()
             by_reason = state.failed_by_reason()
-            write_json_atomic(
-                out_dir / SUMMARY_FILE,
-                {"job": state.job, "config": asdict(config), "counts": counts, "failed_by_reason": by_reason,
-                 "status": stopped},
-            )
+            summary = {"job": state.job, "config": asdict(config), "counts": counts, "failed_by_reason": by_reason,
+                       "status": stopped}
+            if problem is not None:
+                summary["error"] = problem
+            write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return CrawlReport(out_dir, counts["done"], counts["failed"], counts["pending"], by_reason,
                        downloaded, verified, stopped)
 
@@ -672,7 +714,9 @@ def _process(
         return fail(exc.reason)
     except InputError as exc:  # e.g. an unsafe id coming from the service
         return fail(f"bad_input: {exc}")
-    except NetworkError as exc:
+    except HTTPStatusError as exc:  # 404, 410...: this item's own problem, not an outage
+        return fail(f"http_{exc.status_code}: {exc}")
+    except NetworkError as exc:  # retried by the next run (see crawl)
         fail(f"network: {exc}")
         return "network", str(exc)
     with state.transaction():

@@ -75,21 +75,66 @@ class _Skip(Exception):
 # ----------------------------------------------------------------------------- images
 
 
+_MARKER_IN_SCAN = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")  # a marker; not a stuffed 0xFF, a restart or fill
+
+
+def jpeg_end(data: bytes) -> int | None:
+    """Offset just past the end-of-image marker of the JPEG that ``data`` starts with, or ``None``.
+
+    Walks the file's markers from SOI: length-prefixed segments are skipped by
+    their length (so an EXIF thumbnail's own markers are never mistaken for
+    the image's) and each scan's entropy-coded data up to the next marker.
+    ``None`` means the data ends before EOI (a download cut short) or does not
+    start with SOI. Bytes after EOI are not looked at: cameras append
+    trailers there (Insta360 ``.insp`` gyro data, a phone's motion clip).
+    """
+    n = len(data)
+    if data[:2] != b"\xff\xd8":
+        return None
+    pos = 2
+    while True:
+        pos = data.find(b"\xff", pos)  # as libjpeg does, skip stray bytes before a marker
+        if pos < 0:
+            return None
+        while pos < n and data[pos] == 0xFF:  # fill bytes
+            pos += 1
+        if pos >= n:
+            return None
+        marker = data[pos]
+        pos += 1
+        if marker == 0xD9:
+            return pos
+        if marker in (0x00, 0x01, 0xD8) or 0xD0 <= marker <= 0xD7:  # no length field
+            continue
+        if pos + 2 > n:
+            return None
+        length = int.from_bytes(data[pos:pos + 2], "big")
+        if length < 2 or pos + length > n:
+            return None
+        pos += length
+        if marker == 0xDA:  # start of scan: entropy-coded data runs to the next real marker
+            match = _MARKER_IN_SCAN.search(data, pos)
+            if match is None:
+                return None
+            pos = match.start()
+
+
 def read_panorama_image(path: str | Path) -> np.ndarray:
     """Decode an equirectangular image file: ``(H, W, 3)`` uint8 RGB, ``W == 2 H``.
 
     Decoded by OpenCV. Raises :class:`~afford._errors.InputError` naming the
-    file when it is missing, cannot be decoded, is a JPEG cut short (no end
-    marker after its last scan: OpenCV would return it grey-filled), or is not
-    2:1.
+    file when it is missing, cannot be decoded, is a JPEG cut short (its
+    markers end before the end-of-image marker, see :func:`jpeg_end`: some
+    OpenCV builds would return it grey-filled), or is not 2:1. Bytes after a
+    complete JPEG (a camera's trailer) are allowed.
     """
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise InputError(f"cannot read panorama image: {exc.strerror or exc}", path=path) from None
-    if data[:2] == b"\xff\xd8" and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
-        raise InputError("truncated JPEG (no end-of-image marker after the last scan)", path=path)
+    if data[:2] == b"\xff\xd8" and jpeg_end(data) is None:
+        raise InputError("truncated JPEG (the data ends before its end-of-image marker)", path=path)
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise InputError("not a decodable image (corrupt or unsupported format)", path=path)

@@ -47,7 +47,7 @@ import cv2
 import httpx
 import numpy as np
 
-from afford._errors import AuthError, InputError, NetworkError
+from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
 from afford._http import HttpClient, HttpConfig
 from afford.imagery.base import Panorama, check_equirect, check_pano_id, is_blank_or_partial
 from afford.imagery.crawl import CrawlState, ImageRejected
@@ -227,23 +227,39 @@ def _is_point(geometry: Any) -> bool:
 def read_token(token_file: str | Path | None = None, *, environ: Mapping[str, str] = os.environ) -> str:
     """The access token from ``token_file`` (first line) or the ``MAPILLARY_TOKEN`` variable.
 
-    Raises :class:`AuthError` when neither gives one, :class:`DataNotFoundError`-style
+    The file is read as UTF-8 with or without a byte-order mark (as Notepad
+    saves it) and surrounding whitespace is dropped. Raises :class:`AuthError`
+    when neither gives a token or the token holds a character that is not
+    printable ASCII (a curly quote pasted in), :class:`DataNotFoundError`-style
     :class:`InputError` when the file cannot be read. The token is never echoed.
     """
     if token_file is not None:
         path = Path(token_file)
         try:
-            token = path.read_text(encoding="utf-8").strip().splitlines()
+            token = path.read_text(encoding="utf-8-sig").strip().splitlines()
         except FileNotFoundError:
             raise InputError("token file does not exist", path=path) from None
         except (OSError, UnicodeDecodeError) as exc:
             raise InputError(f"cannot read the token file ({type(exc).__name__})", path=path) from None
         if not token or not token[0].strip():
             raise AuthError(f"{path}: the token file is empty")
-        return token[0].strip()
+        return check_token(token[0].strip(), where=str(path))
     token = environ.get(TOKEN_ENV, "").strip()
     if not token:
         raise AuthError(f"no Mapillary access token: pass --token-file or set {TOKEN_ENV}")
+    return check_token(token, where=TOKEN_ENV)
+
+
+def check_token(token: str, *, where: str = "the access token") -> str:
+    """Return ``token`` if it can travel in an HTTP header (printable ASCII), else raise :class:`AuthError`.
+
+    The message names ``where`` (a file or the variable), never the token.
+    """
+    if not (token.isascii() and token.isprintable()):
+        raise AuthError(
+            f"{where}: the Mapillary access token holds a character that is not printable ASCII "
+            "(a curly quote or other pasted character?); a token looks like MLY|... (it is not shown here)"
+        )
     return token
 
 
@@ -295,7 +311,7 @@ class MapillarySource:
         self.bbox = BBox.parse(bbox) if isinstance(bbox, str) else BBox(*bbox).checked()
         if not token:
             raise AuthError(f"no Mapillary access token: pass --token-file or set {TOKEN_ENV}")
-        self._auth = {"Authorization": f"OAuth {token}"}
+        self._auth = {"Authorization": f"OAuth {check_token(token)}"}
         self.config = config
         self.max_images = max_images
         self.base_url = base_url.rstrip("/")
@@ -460,8 +476,8 @@ class MapillarySource:
                 return self._http.get(url).content
             except AuthError:
                 log.info("Mapillary: thumbnail URL of %s refused (expired?), asking for a fresh one", pano.pano_id)
-            except NetworkError as exc:
-                if not any(f"HTTP {c}" in str(exc) for c in (404, 410)):
+            except HTTPStatusError as exc:
+                if exc.status_code not in (404, 410):
                     raise
         record = self._fetch_record(pano.pano_id)
         if record is None or not record.get("thumb_url"):
@@ -475,8 +491,8 @@ class MapillarySource:
         url = f"{self.base_url}/{check_pano_id(image_id)}?{urlencode({'fields': FIELDS})}"
         try:
             item = self._get_json(url)
-        except NetworkError as exc:
-            if "HTTP 404" in str(exc):
+        except HTTPStatusError as exc:
+            if exc.status_code == 404:
                 return None
             raise
         try:

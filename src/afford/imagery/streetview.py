@@ -235,8 +235,8 @@ class StreetViewSource:
         ImageRejected
             The panorama exists but is unusable here (third-party, no heading,
             metadata in an unknown layout); ``links`` of the exception are its links.
-        NetworkError, AuthError
-            The service failed or refused.
+        NetworkError, AuthError, HTTPStatusError
+            The service failed, refused the credentials, or refused this request for good (a 4xx).
         """
         check_pano_id(pano_id)
         url = self._api.build_find_panorama_by_id_request_url(pano_id, False, self.config.locale)

@@ -48,7 +48,8 @@ class OverpassConfig:
     url: str = os.environ.get("AFFORD_OVERPASS_URL", DEFAULT_URL)
     server_timeout_s: int = 180
     max_area_deg2: float = 0.25
-    http: HttpConfig = HttpConfig(timeout_s=200.0, retries=4, backoff_s=2.0)
+    # the client's limit covers the server's query time and the download of the answer
+    http: HttpConfig = HttpConfig(timeout_s=600.0, retries=4, backoff_s=2.0)
 
 
 def parse_bbox(text: str) -> tuple[float, float, float, float]:
@@ -100,6 +101,8 @@ def fetch_overpass(
         Bad bbox, a box too large, or an answer that is not usable.
     NetworkError
         Overpass unreachable (offline) or failing after retries.
+    HTTPStatusError
+        Overpass refused the query for good (a 4xx other than 429, e.g. 400 for a bad query).
     """
     bbox = check_bbox(bbox)
     area = (bbox[2] - bbox[0]) * (bbox[3] - bbox[1])
