@@ -218,7 +218,28 @@ def test_cli_fetch_from_a_recorded_seed(srv, recorded, tmp_path, capsys):
     assert [r["pano_id"] for r in rows] == [TYROL]
     assert rows[0]["links"] == "AAjvI78af4vr-4DBoGoA8g@182.49@;f4TfGXWvYXCWO0KA4SK0vA@359.85@"
     assert rows[0]["heading_deg"] == "1.01" and rows[0]["capture_date"] == "2021-03" and rows[0]["source"] == "gsv"
+    # the rig's orientation (photometa [heading, tilt 85.173, roll 1.807]) is kept, not dropped
+    assert rows[0]["pitch_deg"] == "4.827" and rows[0]["roll_deg"] == "1.807"
     assert "failed 2 (not_found 2)" in capsys.readouterr().out
+
+
+def test_build_says_photometa_orientation_is_not_levelled(srv, recorded, tmp_path, caplog):
+    import logging
+
+    from afford.dataset import builder
+    from afford.imagery.local import LocalFolderSource
+
+    FakeStreetView(srv, recorded, tile=(512, 512))
+    out = tmp_path / "gsv"
+    assert main(["fetch", "gsv", "--seed", TYROL, "--zoom", "0", "--max", "1", "--out", str(out), "--rate", "0",
+                 "--base-url", srv.url]) == 0
+    pano = next(iter(LocalFolderSource(out)))
+    assert float(pano.extra["pitch_deg"]) == pytest.approx(4.827) and float(pano.extra["roll_deg"]) == pytest.approx(1.807)
+    builder._RIG_WARNED.discard(pano.source)
+    with caplog.at_level(logging.WARNING, logger=builder.__name__):
+        builder._warn_rig_orientation(pano)
+        builder._warn_rig_orientation(pano)  # once per source
+    assert len([r for r in caplog.records if "not levelled" in r.getMessage()]) == 1
 
 
 # ----------------------------------------------------------------------------- hand-made graph, images

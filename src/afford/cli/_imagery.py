@@ -104,7 +104,7 @@ def fetch_gsv(
 ) -> None:
     """Crawl Street View breadth-first over panorama links from --seed or --near, as the paper does.
 
-    Each panorama is saved at --zoom as DIR/panos/<id>.jpg and listed in DIR/panoramas.csv (pano_id, image, lat, lon, heading_deg, capture_date, links, source), which LocalFolderSource(DIR, format="sidecar") reads back. Black or partly black stitches are recorded as failed, never saved.
+    Each panorama is saved at --zoom as DIR/panos/<id>.jpg and listed in DIR/panoramas.csv (pano_id, image, lat, lon, heading_deg, capture_date, links, source, and the rig's pitch_deg, roll_deg where Street View gives them; these do not level the crops yet: docs/gsv-tilt.md), which LocalFolderSource(DIR, format="sidecar") reads back. Black or partly black stitches are recorded as failed, never saved.
 
     Interrupted? Rerun the same command: nothing is lost or downloaded twice.
     """

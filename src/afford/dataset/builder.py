@@ -295,6 +295,24 @@ def _build_chunk(fresh, network, out, config, cropper, pool, source):
     return rows, skipped
 
 
+_RIG_WARNED: set[str] = set()
+
+
+def _warn_rig_orientation(pano: Panorama) -> None:
+    """Say once per source that a panorama's photometa pitch / roll leave its crops unlevelled."""
+    try:
+        lean = max(abs(float(pano.extra.get(k) or 0.0)) for k in ("pitch_deg", "roll_deg"))
+    except (TypeError, ValueError):
+        return
+    if lean > 0.5 and pano.source not in _RIG_WARNED:
+        _RIG_WARNED.add(pano.source)
+        log.warning(
+            "panorama %s (and maybe others of source %s) records the rig's pitch / roll (%s / %s deg) but no "
+            "tilt_yaw_deg / tilt_pitch_deg: its crops are not levelled (the photometa convention is not measured "
+            "yet; docs/gsv-tilt.md)", pano.pano_id, pano.source, pano.extra.get("pitch_deg"), pano.extra.get("roll_deg"),
+        )
+
+
 def _one_pano(pano: Panorama, offsets: np.ndarray, out: Path, config: BuildConfig, cropper: Cropper, render):
     """Views of one panorama: ``(rows, None)``, or ``([], reason)`` when it must be skipped."""
     try:
@@ -308,6 +326,8 @@ def _one_pano(pano: Panorama, offsets: np.ndarray, out: Path, config: BuildConfi
             if is_blank_or_partial(image, max_blank_fraction=config.max_blank_fraction):
                 return [], "black or partial panorama (failed stitch)"
             tilt = PanoTilt.from_extra(pano.extra) if config.level_panoramas else None
+            if tilt is None and config.level_panoramas:
+                _warn_rig_orientation(pano)
             images = cropper.crop_many(image, yaws, heading_deg=pano.heading_deg, tilt=tilt)
     except InputError as exc:
         return [], str(exc)

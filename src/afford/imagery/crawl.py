@@ -69,7 +69,11 @@ STATE_FILE = "crawl_state.sqlite"
 SUMMARY_FILE = "crawl.json"
 SIDECAR_FILE = "panoramas.csv"
 PERSPECTIVE_SIDECAR_FILE = "perspective.csv"
-SIDECAR_COLUMNS = ("pano_id", "image", "lat", "lon", "heading_deg", "capture_date", "links", "source")
+SIDECAR_COLUMNS = ("pano_id", "image", "lat", "lon", "heading_deg", "capture_date", "links", "source",
+                   "pitch_deg", "roll_deg")
+#: Street View's rig orientation (photometa tilt and roll, degrees), kept so that no metadata is lost;
+#: ``build-dataset`` does not level with them yet (their sign convention is unmeasured: docs/gsv-tilt.md).
+RIG_COLUMNS = ("pitch_deg", "roll_deg")
 PANO_DIR = "panos"
 PERSPECTIVE_DIR = "perspective"
 _STATE_VERSION = 1
@@ -444,6 +448,7 @@ def sidecar_record(pano: Panorama, image: str) -> dict[str, Any]:
         "links": format_links(pano.links),
         "source": pano.source,
         "is_pano": bool(pano.extra.get("is_pano", True)),
+        **{k: float(pano.extra[k]) for k in RIG_COLUMNS if isinstance(pano.extra.get(k), (int, float))},
     }
 
 
@@ -462,6 +467,7 @@ def write_sidecars(state: CrawlState) -> None:
                 writer.writerow([
                     r["pano_id"], r["image"], f"{r['lat']:.8f}", f"{r['lon']:.8f}",
                     f"{r['heading_deg']:.2f}", r["capture_date"], r["links"], r.get("source", ""),
+                    *(f"{r[k]:.3f}" if k in r else "" for k in RIG_COLUMNS),
                 ])
 
 
