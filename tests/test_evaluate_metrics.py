@@ -104,6 +104,8 @@ def test_majority_baseline_has_balanced_accuracy_one_half():
     assert res["metrics"]["accuracy"]["baseline"]["value"] == pytest.approx(2 / 5)
     assert res["metrics"]["precision"]["baseline"]["value"] is None  # never predicts 1: undefined, not 0
     assert res["class_balance"] == {"0": 16, "1": 24}
+    assert b.class_counts == {"0": 2, "1": 1}
+    assert res["class_shift"] == pytest.approx(abs(2 / 3 - 16 / 40), abs=1e-4)  # total variation distance of the shares
     assert res["confusion_matrix"]["model"] == [[0, 16], [0, 24]]
     assert res["confusion_matrix"]["baseline"] == [[16, 0], [24, 0]]
 
@@ -359,3 +361,23 @@ def test_bad_inputs_raise_one_clear_error():
     with pytest.raises(InputError, match="needs a pano_id"):
         evaluate_task("wrong_way", np.array([0, 1]), np.array([0.5, 0.1]), b,
                       boot=BootstrapConfig(n_resamples=1000, cluster="pano"))
+
+
+def test_the_report_says_when_class_shares_shift_between_train_and_test():
+    from afford.evaluate.report import _task_section
+
+    train = pd.DataFrame({"num_lanes": pd.array([1] * 50 + [2] * 40 + [3] * 10, dtype="Int8")})
+    b = fit_baseline(train, "num_lanes")
+
+    def section(y):
+        res = evaluate_task("num_lanes", y, y.astype(float), b, boot=BOOT)
+        res.update(n_evaluated=len(y), n_unknown=0, n_not_applicable=0)  # as evaluate() adds them
+        return "\n".join(_task_section(res, {}))
+
+    y_far = np.tile([1, 2, 2, 2, 2, 2, 2, 3, 3, 3], 6)  # 10 / 60 / 30 %: TV distance 0.40
+    text = section(y_far)
+    assert "class shares (%, 1 / 2 / 3): train 50 / 40 / 10, this split 10 / 60 / 30" in text
+    assert "the shares differ" in text
+    y_near = np.tile([1, 1, 1, 1, 1, 2, 2, 2, 2, 3], 6)
+    text = section(y_near)
+    assert "total variation distance 0.00" in text and "the shares differ" not in text

@@ -292,7 +292,9 @@ class Baseline:
     median, not the mode), the majority class 0/1 for binary tasks. ``class_value`` (lanes only) is
     the majority class, the constant scored by the accuracy metrics and the confusion matrix.
     ``spread`` is the mean resultant length for the heading angle, the standard deviation for
-    distance, the majority share for classes.
+    distance, the majority share for classes. ``class_counts`` (lanes and binary tasks): the
+    train split's views per class, so a report can say how far the evaluated split's shares lie
+    from the ones the baseline (and the model) learnt.
     """
 
     task: str
@@ -302,6 +304,7 @@ class Baseline:
     n_train: int
     spread: float
     class_value: float | None = None
+    class_counts: dict[str, int] | None = None
 
     def predict(self, n: int) -> np.ndarray:
         """The baseline's prediction for ``n`` views (a probability 0/1 for binary tasks)."""
@@ -354,15 +357,17 @@ def fit_baseline(train: pd.DataFrame, task: str) -> Baseline:
     counts = np.array([(y == c).sum() for c in classes])
     best = int(np.argmax(counts))  # ties: the smaller class
     majority, share = float(classes[best]), float(counts[best] / len(y))
+    class_counts = {str(c): int(n) for c, n in zip(classes, counts, strict=True)}
     if info.kind == "binary":
-        return Baseline(task, info.kind, majority, "train majority class", len(y), share)
+        return Baseline(task, info.kind, majority, "train majority class", len(y), share, class_counts=class_counts)
     # Lanes are scored by MAE, which the median minimises, not the mode: with train counts 45 / 43 /
     # 12 % the majority (1) scores 0.67 on train, the median class (2) 0.57. Ties: the majority.
     cost = np.array([np.abs(y - c).sum() for c in classes])
     tied = np.flatnonzero(np.isclose(cost, cost.min()))
     median = float(classes[tied[np.argmax(counts[tied])]])
     description = "train median class" if median != majority else "train median = majority class"
-    return Baseline(task, info.kind, median, description, len(y), share, class_value=majority)
+    return Baseline(task, info.kind, median, description, len(y), share, class_value=majority,
+                    class_counts=class_counts)
 
 
 # --------------------------------------------------------------------------- bootstrap
@@ -665,6 +670,13 @@ def evaluate_task(
         classes = NUM_LANES_CLASSES if info.kind == "ordinal" else (0, 1)
         hard, base_hard = _hard(info.kind, pred, threshold), _hard(info.kind, base_class, threshold)
         result["class_balance"] = {str(c): int((true == c).sum()) for c in classes}
+        if baseline.class_counts and len(true):
+            # total variation distance between the train and evaluated class shares: a constant
+            # baseline's score moves with it (a model's priors too); balanced accuracy does not
+            train_n = np.array([baseline.class_counts.get(str(c), 0) for c in classes], dtype=np.float64)
+            here_n = np.array([result["class_balance"][str(c)] for c in classes], dtype=np.float64)
+            if train_n.sum() > 0:
+                result["class_shift"] = round(float(0.5 * np.abs(train_n / train_n.sum() - here_n / here_n.sum()).sum()), 4)
         if info.kind == "binary" and len(np.unique(true)) == 1:
             # Balanced accuracy is then the recall of that one class: 1.0 for the majority baseline
             # and for any model that never says otherwise. Such a number scores nothing.

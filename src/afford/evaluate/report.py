@@ -26,6 +26,9 @@ PAPER_REFERENCE: tuple[dict[str, Any], ...] = (
 )
 
 
+CLASS_SHIFT_NOTE = 0.15  # train vs evaluated class shares this far apart get a note in the report
+
+
 def fmt_value(value: float | None, metric: str) -> str:
     """A metric value for a table: 2 decimals with a unit for errors, 3 decimals for shares/rates."""
     if value is None:
@@ -78,6 +81,19 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
     ]
     if "class_balance" in res:
         lines.append("- class balance (true): " + ", ".join(f"{k}: {v}" for k, v in res["class_balance"].items()))
+        if base.get("class_counts") and "class_shift" in res:
+            total_here = sum(res["class_balance"].values()) or 1
+            total_train = sum(base["class_counts"].values()) or 1
+            shares = " / ".join(f"{100 * v / total_train:.0f}" for v in base["class_counts"].values())
+            here = " / ".join(f"{100 * v / total_here:.0f}" for v in res["class_balance"].values())
+            names = " / ".join(base["class_counts"])
+            line = (f"- class shares (%, {names}): train {shares}, this split {here} "
+                    f"(total variation distance {res['class_shift']:.2f})")
+            if res["class_shift"] >= CLASS_SHIFT_NOTE:
+                line += ("; **the shares differ**: a constant's score (the baseline) depends on that shift as much "
+                         "as on the images, and a model that learnt the train shares carries them over; "
+                         "balanced accuracy does not depend on the shares")
+            lines.append(line)
     if "unscoreable" in res:
         lines.append(f"- **not scoreable**: {res['unscoreable']} (the numbers below are shown, not claimed)")
     if "no_interval" in res:
