@@ -27,3 +27,11 @@ def test_demo_runs_and_resumes(tmp_path, helsinki_pbf):
     mtime = (out / "dataset" / "views.parquet").stat().st_mtime_ns
     run_demo(out, quick=True, minutes=0.1, panoramas=40)
     assert (out / "dataset" / "views.parquet").stat().st_mtime_ns == mtime
+
+
+def test_demo_refuses_unknown_markings_before_writing(tmp_path, capsys):
+    from afford.cli import main
+
+    assert main(["demo", "--out", str(tmp_path / "d"), "--markings", "uk"]) == 2
+    assert "--markings must be one of us, eu, fi, got 'uk'" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

@@ -25,12 +25,14 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(Path("demo"), "--out", help="Folder for the dataset, the run and the report."),
         minutes: float | None = typer.Option(None, "--train-minutes", help="Training time bound (default 8, quick 1)."),
         panoramas: int | None = typer.Option(None, "--panoramas", help="Rendered panoramas (default 1500, quick 240)."),
+        markings: str = typer.Option("fi", "--markings", help="Road markings: fi (Finland's, yellow centre lines), eu, us."),
     ) -> None:
         """Run collect, label, train, evaluate and report on the embedded Helsinki map (offline, CPU)."""
-        run_demo(out, quick=quick, minutes=minutes, panoramas=panoramas)
+        run_demo(out, quick=quick, minutes=minutes, panoramas=panoramas, markings=markings)
 
 
-def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, panoramas: int | None = None) -> dict:
+def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, panoramas: int | None = None,
+             markings: str = "fi") -> dict:
     """The demo as a function (tests call it on a tiny scale); returns the evaluation metrics."""
     import time
 
@@ -45,6 +47,11 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     from afford.synth import SynthSource, helsinki_pbf
     from afford.train import TrainConfig, train
 
+    from afford._errors import InputError
+    from afford.synth import MARKINGS
+
+    if markings not in MARKINGS:
+        raise InputError(f"--markings must be one of {', '.join(MARKINGS)}, got {markings!r}")
     console = Console(stderr=True)
     plan = dict(QUICK if quick else FULL)
     if minutes is not None:
@@ -61,10 +68,10 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     # Bike lanes are rare on Helsinki's roads (most cycle paths are separate ways): oversample them
     # so the bike-lane affordance has positives in every split. Finnish markings: a yellow centre
     # line between the directions (white, a 1+1 road looks like a two-lane one-way road).
-    source = SynthSource(network, n_panos=plan["panoramas"], seed=0, markings="fi", bike_lane_fraction=0.15)
+    source = SynthSource(network, n_panos=plan["panoramas"], seed=0, markings=markings, bike_lane_fraction=0.15)
     data = out / "dataset"
     config = BuildConfig(views_per_pano=plan["views"], seed=0)
-    provenance = {"source": f"synth:{osm.name}?n={plan['panoramas']}&markings=fi&bike_lane_fraction=0.15", "osm": osm.name,
+    provenance = {"source": f"synth:{osm.name}?n={plan['panoramas']}&markings={markings}&bike_lane_fraction=0.15", "osm": osm.name,
                   "renderer": {k: v for k, v in source.describe().items() if k != "scene"}}
     with Progress(TextColumn("[bold]render + label"), BarColumn(), MofNCompleteColumn(), TextColumn("panoramas"),
                   TimeElapsedColumn(), console=console) as bar:
