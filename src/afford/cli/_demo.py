@@ -40,15 +40,13 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from afford._errors import InputError
     from afford.dataset.builder import BuildConfig, build_dataset
     from afford.dataset.split import SplitConfig, split_dataset
     from afford.evaluate import EvaluateConfig, evaluate
     from afford.osm import RoadNetwork
-    from afford.synth import SynthSource, helsinki_pbf
+    from afford.synth import MARKINGS, SynthSource, helsinki_pbf
     from afford.train import TrainConfig, train
-
-    from afford._errors import InputError
-    from afford.synth import MARKINGS
 
     if markings not in MARKINGS:
         raise InputError(f"--markings must be one of {', '.join(MARKINGS)}, got {markings!r}")
