@@ -35,3 +35,19 @@ def test_demo_refuses_unknown_markings_before_writing(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "d"), "--markings", "uk"]) == 2
     assert "--markings must be one of us, eu, fi, got 'uk'" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_demo_summary_flags_a_class_share_shift():
+    from rich.console import Console
+
+    from afford.cli._demo import _print_summary
+
+    entry = {"model": {"value": 0.52, "ci": [0.47, 0.57]}, "baseline": {"value": 0.83}, "beats_baseline": True}
+    res = {"primary_metric": "mae_lanes", "metrics": {"mae_lanes": entry}, "n_evaluated": 1236, "kind": "ordinal",
+           "prediction_spread": {"collapsed": False}, "class_shift": 0.27}
+    console = Console(record=True, width=200)
+    _print_summary({"tasks": {"num_lanes": res}}, console)
+    assert "yes (class shares shift 0.27: see report)" in console.export_text()
+    console = Console(record=True, width=200)
+    _print_summary({"tasks": {"num_lanes": {**res, "class_shift": 0.05}}}, console)
+    assert "shift" not in console.export_text()

@@ -114,7 +114,7 @@ def _print_summary(metrics: dict, console) -> None:
     from rich.table import Table
 
     from afford.evaluate.metrics import predictions_collapsed
-    from afford.evaluate.report import fmt_ci, fmt_value
+    from afford.evaluate.report import CLASS_SHIFT_NOTE, fmt_ci, fmt_value
 
     table = Table(title="afford-net on held-out Helsinki blocks (rendered views), test split")
     for col in ("affordance", "metric", "model [95% CI]", "trivial baseline", "beats baseline", "n"):
@@ -128,6 +128,8 @@ def _print_summary(metrics: dict, console) -> None:
         verdict = "n/a (one class)" if "unscoreable" in res else "yes" if m["beats_baseline"] else "NO"
         if predictions_collapsed(res):
             verdict += " (collapsed)"
+        if res.get("class_shift", 0.0) >= CLASS_SHIFT_NOTE:
+            verdict += f" (class shares shift {res['class_shift']:.2f}: see report)"
         table.add_row(task, name, fmt_ci(m["model"], name), fmt_value(m["baseline"]["value"], name),
                       verdict, str(res["n_evaluated"]))
     console.print(table)
