@@ -15,7 +15,7 @@ def fetch(
     out: Path = typer.Option(..., "--out", help="Output .json or .json.gz (Overpass JSON)."),
     url: str | None = typer.Option(None, "--url", help="Overpass interpreter URL (default: $AFFORD_OVERPASS_URL or overpass-api.de)."),
     cache_dir: Path | None = typer.Option(None, "--cache-dir", help="Cache folder (default: $AFFORD_CACHE_DIR/overpass or ~/.cache/afford/overpass)."),
-    timeout_s: float = typer.Option(200.0, "--timeout", help="Limit on one request attempt, seconds: the server's query time and the download together."),
+    timeout_s: float = typer.Option(600.0, "--timeout", help="Limit on one request attempt, seconds: the server's query time and the download together."),
     retries: int = typer.Option(4, "--retries", help="Further attempts after a transient failure."),
 ) -> None:
     """Download every highway and building way in a bounding box from the Overpass API (cached on disk)."""
@@ -23,13 +23,12 @@ def fetch(
 
     from rich.console import Console
 
-    from afford._http import HttpConfig
     from afford.osm import OverpassConfig, fetch_overpass
     from afford.osm.overpass import parse_bbox
 
     box = parse_bbox(bbox)
     cfg = OverpassConfig()
-    cfg = dataclasses.replace(cfg, url=url or cfg.url, http=HttpConfig(timeout_s=timeout_s, retries=retries, backoff_s=2.0))
+    cfg = dataclasses.replace(cfg, url=url or cfg.url, http=dataclasses.replace(cfg.http, timeout_s=timeout_s, retries=retries))
     console = Console(stderr=True)
     with console.status(f"asking {cfg.url} for {box}"):
         path = fetch_overpass(box, out, config=cfg, cache_dir=cache_dir)

@@ -237,6 +237,7 @@ class CrawlState:
             db = sqlite3.connect(self.path, isolation_level=None)
             db.execute("PRAGMA journal_mode=WAL")
             db.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL survives a killed process
+            db.create_function("reason_code", 1, lambda r: _reason_code(r or ""), deterministic=True)
             db.executescript(
                 """
                 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -369,9 +370,8 @@ class CrawlState:
         """
         sql = "UPDATE items SET status = 'pending', reason = NULL WHERE status = 'failed'"
         args: tuple[str, ...] = ()
-        if code is not None:  # the reason's code, as _reason_code reads it: the part before ':'
-            sql += (" AND TRIM(CASE WHEN instr(reason, ':') > 0 THEN substr(reason, 1, instr(reason, ':') - 1)"
-                    " ELSE reason END) = ?")
+        if code is not None:
+            sql += " AND reason_code(reason) = ?"
             args = (code,)
         n = self.db.execute(sql, args).rowcount
         self._counts["failed"] -= n
