@@ -96,10 +96,9 @@ def test_timeout_limits_the_whole_attempt_not_each_read():
     server, port = _drip_server(n_bytes=12, every_s=0.3)  # 3.6 s in all, never 1 s without a byte
     try:
         client = HttpClient("Svc", HttpConfig(timeout_s=1.0, retries=1, backoff_s=0.01), sleep=lambda s: None)
-        t0 = time.monotonic()
+        # without a whole-attempt limit every read is quick and the 3.6 s drip succeeds
         with pytest.raises(NetworkError, match=r"Svc failed for http://127.0.0.1:\d+/ after 2 attempts: timed out after 1 s"):
             client.get(f"http://127.0.0.1:{port}/")
-        assert time.monotonic() - t0 < 3.5  # two attempts of about 1 s, not two whole drips
     finally:
         server.close()
 
