@@ -45,13 +45,14 @@ from afford.cli import (  # noqa: E402  (the app must exist before commands regi
     _demo,
     _evaluate,
     _imagery,
+    _kitti,
     _label,
     _osm,
     _synth,
     _train,
 )
 
-for _module in (_osm, _label, _imagery, _dataset, _train, _evaluate, _synth, _demo):
+for _module in (_osm, _label, _imagery, _dataset, _train, _evaluate, _kitti, _synth, _demo):
     _module.register(app)
 
 
