@@ -258,6 +258,8 @@ def test_contact_sheet_requires_split_column(world, tmp_path):
     build_dataset(LocalFolderSource(folder), net, tmp_path / "ds", BuildConfig(views_per_pano=1))
     with pytest.raises(InputError, match="run `afford split` first"):
         write_contact_sheet(tmp_path / "ds", tmp_path / "s.png", split="test")
+    for bad in (["--columns", "0"], ["--n", "-3"]):  # were a ZeroDivisionError / ValueError traceback
+        assert main(["show", str(tmp_path / "ds"), *bad]) == 2
 
 
 def test_open_source_errors(tmp_path):
@@ -284,3 +286,75 @@ def test_real_sf_subset(sf_panos, sf_overpass, tmp_path):
     assert result.panoramas == 30 and len(views) == 180
     assert (views["source"] == "gsv").all() and (views["capture_date"] == "2015-07").mean() > 0.5
     assert (views["status"] == "ok").mean() > 0.8
+
+
+def test_a_build_killed_midway_resumes_to_the_same_bytes(world, tmp_path):
+    # SIGKILL (no Python cleanup, unlike Ctrl-C) after 2 of 4 chunks, in a child process.
+    import subprocess
+    import sys
+
+    net, folder, osm = world
+    script = (
+        "import os, signal, sys\n"
+        "from afford.dataset.builder import BuildConfig, build_dataset\n"
+        "from afford.imagery.local import LocalFolderSource\n"
+        "from afford.osm import RoadNetwork\n"
+        "def die(done, total):\n"
+        "    if done >= 6: os.kill(os.getpid(), signal.SIGKILL)\n"
+        "build_dataset(LocalFolderSource(sys.argv[1]), RoadNetwork.from_file(sys.argv[2]), sys.argv[3],\n"
+        "              BuildConfig(chunk_panos=3), progress=die)\n"
+    )
+    child = subprocess.run([sys.executable, "-c", script, str(folder), str(osm), str(tmp_path / "b")], check=False)
+    assert child.returncode == -9 and not (tmp_path / "b" / "views.parquet").exists()
+    assert len(list((tmp_path / "b" / ".build").glob("part-*.parquet"))) == 2
+    again = build_dataset(LocalFolderSource(folder), net, tmp_path / "b", BuildConfig(chunk_panos=3))
+    assert again.resumed_chunks == 2 and again.views == 60
+    build_dataset(LocalFolderSource(folder), net, tmp_path / "a", BuildConfig(chunk_panos=3))
+    assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
+
+
+def test_a_build_with_no_usable_panorama_is_one_clear_error(world, tmp_path, capsys):
+    # It wrote an empty views.parquet marked complete (a crash in the CLI's summary when the source
+    # was empty, "0 views of 0 panoramas" and exit 0 when every panorama was skipped).
+    _, folder, osm = world
+    empty = make_folder(tmp_path / "empty", n=0)
+    out = tmp_path / "ds"
+    assert main(["build-dataset", "--source", str(empty), "--osm", str(osm), "--out", str(out)]) == 2
+    assert capsys.readouterr().err.splitlines()[-1] == f"afford: error: {out}: no views built: the source gave no panoramas"
+    assert not (out / "views.parquet").exists()
+    for p in (folder / "panos").iterdir():
+        p.with_suffix(".bak").write_bytes(p.read_bytes())
+        p.write_bytes(b"not a jpeg")
+    out = tmp_path / "ds2"
+    assert main(["build-dataset", "--source", str(folder), "--osm", str(osm), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()[-1]
+    assert err.startswith(f"afford: error: {out}: no views built: all 10 panoramas were skipped (first: p00: ")
+    assert str(folder / "panos" / "p00.jpg") in err and not (out / "views.parquet").exists()
+    for p in (folder / "panos").glob("*.bak"):  # fixed: the rerun builds, it does not reuse the skips
+        p.rename(p.with_suffix(".jpg"))
+    assert main(["build-dataset", "--source", str(folder), "--osm", str(osm), "--out", str(out)]) == 0
+    assert len(pd.read_parquet(out / "views.parquet")) == 60
+
+
+def test_a_split_that_leaves_a_side_empty_is_refused(world, tmp_path):
+    # Both were silent: val got no panorama, and training failed later ("no usable rows with split == 'val'").
+    with pytest.raises(InputError, match=r"no panorama is left for val \(0.1 of 4 panorama\(s\) rounds to none\)"):
+        assign_splits(np.full(4, 60.0) + np.arange(4) * 1e-3, np.full(4, 5.9), SplitConfig())
+    # 50 panoramas 10 m apart from west to east: val is a 50 m strip between test and a 60 m buffer.
+    lat, lon = np.array([latlon(10.0 * i, 0.0) for i in range(50)]).T
+    with pytest.raises(InputError, match=r"no panorama is left for val \(5 panorama\(s\) before the buffer, "
+                                         r"all within 60 m of another side\)"):
+        assign_splits(lat, lon, SplitConfig(buffer_m=60))
+    assert "val" in set(assign_splits(lat, lon, SplitConfig(buffer_m=30)))
+    assert "val" not in set(assign_splits(lat, lon, SplitConfig(val_fraction=0, buffer_m=60)))  # none asked for
+
+
+def test_split_reports_osm_ways_on_two_sides(world, tmp_path):
+    net, folder, _ = world
+    build_dataset(LocalFolderSource(folder), net, tmp_path / "ds", BuildConfig(yaw_offsets_deg=(0.0,)))
+    counts = split_dataset(tmp_path / "ds", SplitConfig(by="latitude", test_fraction=0.3, val_fraction=0.2, buffer_m=5))
+    views = pd.read_parquet(tmp_path / "ds" / "views.parquet")
+    on_way_1 = views[(views["status"] == "ok") & (views["way_id"] == 1)]
+    assert set(on_way_1["split"]) == {"train", "val", "test"}  # the one street runs through every side
+    assert counts["shared_ways"]["train/test"] == {"ways": 1, "views": int((on_way_1["split"] == "test").sum())}
+    assert json.loads((tmp_path / "ds" / "split.json").read_text())["counts"]["shared_ways"] == counts["shared_ways"]

@@ -238,3 +238,24 @@ def test_resize_images_keeps_same_size_and_shapes():
     assert resize_images(imgs, 40) is imgs
     assert resize_images(imgs, 20).shape == (2, 3, 20, 20)
     assert resize_images(imgs[0], 64).shape == (3, 64, 64)
+
+
+def test_label_values_outside_the_format_are_refused(tmp_path):
+    # An unknown written as -1 (or 0 lanes) instead of null was read as a known label: training learnt it.
+    ds = make_toy_dataset(tmp_path / "d", 12, seed=1, size=32)
+    views = pd.read_parquet(ds / "views.parquet")
+    ok = views.index[views["status"] == "ok"]
+    bad = views.copy()
+    bad.loc[ok[:2], "wrong_way"] = -1
+    bad.loc[ok[1], "num_lanes"] = 0
+    bad.to_parquet(ds / "views.parquet")
+    first = views.at[ok[0], "view_id"]
+    with pytest.raises(InputError, match=rf"views.parquet: label values outside the format: 1 num_lanes not 1, 2 or 3 "
+                                         rf"\(first: view {views.at[ok[1], 'view_id']} = 0\); 2 wrong_way not 0/1 "
+                                         rf"\(first: view {first} = -1\); an unknown label must be null"):
+        read_views(ds)
+    read_views(ds, tasks=("heading_angle",))  # only the tasks asked for are checked
+    bad = views.copy()
+    bad.loc[views["status"] != "ok", "wrong_way"] = -1  # rows without labels are never read
+    bad.to_parquet(ds / "views.parquet")
+    read_views(ds)

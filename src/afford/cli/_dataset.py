@@ -97,7 +97,13 @@ def register(app: typer.Typer) -> None:
         for side in ("train", "val", "test", "buffer"):
             if side in counts["panoramas"]:
                 table.add_row(side, f"{counts['panoramas'][side]:,}", f"{counts['views'].get(side, 0):,}")
-        Console().print(table)
+        console = Console()
+        console.print(table)
+        shared = {pair: c for pair, c in counts["shared_ways"].items() if c["ways"]}
+        if shared:  # a split by position cannot avoid them: a long street crosses the boundary
+            console.print("OSM ways on two sides: " + ", ".join(
+                f"{pair} {c['ways']} (holding {c['views']:,} {pair.split('/')[1]} views)" for pair, c in shared.items()),
+                soft_wrap=True)
 
     @app.command("show")
     def show_cmd(

@@ -230,7 +230,7 @@ def build_dataset(
             done += len(chunk)
             if progress is not None:
                 progress(done, total)
-    return _finish(out, meta, result, n_chunks)
+    return _finish(out, meta, result, n_chunks, source)
 
 
 def _read_ids(path: Path) -> list[str] | None:
@@ -364,7 +364,7 @@ def _label_rows(rows: list[dict[str, Any]], network: RoadNetwork, config: BuildC
     return table
 
 
-def _finish(out: Path, meta: dict[str, Any], result: BuildResult, n_chunks: int) -> BuildResult:
+def _finish(out: Path, meta: dict[str, Any], result: BuildResult, n_chunks: int, source: PanoramaSource) -> BuildResult:
     build = out / ".build"
     parts = [build / f"part-{k:06d}.parquet" for k in range(n_chunks)]  # not parts of a larger, older source
     tables = [pq.read_table(p) for p in parts]
@@ -377,6 +377,12 @@ def _finish(out: Path, meta: dict[str, Any], result: BuildResult, n_chunks: int)
     skipped: list[tuple[str, str]] = []
     for p in (build / f"skipped-{k:06d}.json" for k in range(n_chunks)):
         skipped += [(s["pano_id"], s["reason"]) for s in json.loads(p.read_text(encoding="utf-8"))]
+    if views.empty:  # not a dataset: say why, and keep no chunk, so a rerun after a fix builds afresh
+        shutil.rmtree(build, ignore_errors=True)
+        unread = len(getattr(source, "skipped", ()))
+        why = (f"all {len(skipped)} panoramas were skipped (first: {skipped[0][0]}: {skipped[0][1]})" if skipped
+               else "the source gave no panoramas" + (f" ({unread} skipped while reading it: see the warnings)" if unread else ""))
+        raise InputError(f"no views built: {why}", path=out)
     with atomic_path(out / "views.parquet") as tmp:
         pq.write_table(pa.Table.from_pandas(views, preserve_index=False), tmp)
     with atomic_path(out / "skipped.csv") as tmp:

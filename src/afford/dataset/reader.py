@@ -52,7 +52,8 @@ def read_views(
     DataNotFoundError
         The folder or ``views.parquet`` does not exist, or images are missing (how many and the first).
     InputError
-        ``views.parquet`` cannot be read, or lacks a required or label column.
+        ``views.parquet`` cannot be read, lacks a required or label column, or a usable row holds a label
+        value the format does not allow (-1 or 0 lanes for "unknown": unknown is null).
     """
     root = Path(dataset_dir)
     path = root / "views.parquet"
@@ -81,12 +82,39 @@ def read_views(
     dup = views["view_id"].duplicated()
     if dup.any():
         raise InputError(f"view_id is not unique: {int(dup.sum())} repeated (first: {views.loc[dup, 'view_id'].iloc[0]})", path=path)
+    bad = [_out_of_range(views, t) for t in tasks]
+    bad = [b for b in bad if b]
+    if bad:  # an unknown label written as -1 (or 0 lanes) would be learnt as a value
+        raise InputError(f"label values outside the format: {'; '.join(bad)}; an unknown label must be null "
+                         "(docs/dataset-format.md)", path=path)
     if check_images:
         ok = views.loc[views["status"] == "ok", "image"].astype(str)
         absent = [p for p in ok if not (root / p).is_file()]
         if absent:
             raise DataNotFoundError(f"{len(absent)} of {len(ok)} images missing, first: {absent[0]}", path=root)
     return views
+
+
+_VALID = {  # task kind -> (test on the non-null values, what the format allows)
+    "binary": (lambda v: v.isin([0, 1]), "0/1"),
+    "ordinal": (lambda v: v.isin([1, 2, 3]), "1, 2 or 3"),
+    "angle": (lambda v: (v > -180) & (v <= 180), "(-180, 180]"),
+    "regression": (lambda v: np.isfinite(v) & (v >= 0), ">= 0"),
+}
+
+
+def _out_of_range(views: pd.DataFrame, task: str) -> str:
+    """How many usable rows hold a value of ``task``'s column the format does not allow, and the first; or ''."""
+    col = BY_NAME[task].column
+    given = views.loc[views["status"] == "ok", col]
+    given = given[given.notna()]
+    values = pd.to_numeric(given, errors="coerce").astype("float64")
+    test, allowed = _VALID[BY_NAME[task].kind]
+    bad = values.isna() | ~test(values)
+    if not bad.any():
+        return ""
+    first = bad.idxmax()
+    return f"{int(bad.sum())} {col} not {allowed} (first: view {views.at[first, 'view_id']} = {given[first]})"
 
 
 def views_hash(dataset_dir: str | Path) -> str:

@@ -56,6 +56,8 @@ def contact_sheet(
     view_ids: list[str] | None = None,
 ) -> tuple[np.ndarray, pd.DataFrame]:
     """A grid image (RGB uint8) of ``n`` random views (or ``view_ids``) with labels, and the rows shown."""
+    if n < 1 or columns < 1:
+        raise InputError(f"n and columns must be at least 1, got n={n}, columns={columns}")
     root = Path(dataset_dir)
     path = root / "views.parquet"
     if not path.is_file():

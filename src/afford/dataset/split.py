@@ -88,13 +88,32 @@ def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitC
     elif config.by == "block":
         bx, by = np.floor(x / config.block_m).astype(np.int64), np.floor(y / config.block_m).astype(np.int64)
         _, block = np.unique(np.stack([bx, by], axis=1), axis=0, return_inverse=True)
-        return _apply_buffer(_whole_blocks(block.ravel(), rng, n_test, n_val, config.block_m), x, y, config.buffer_m)
+        sides = _whole_blocks(block.ravel(), rng, n_test, n_val, config.block_m)
+        return _check_sides(_apply_buffer(sides, x, y, config.buffer_m), sides, config)
     else:
         order = rng.permutation(n)
     split = np.full(n, "train", dtype=object)
     split[order[:n_test]] = "test"
     split[order[n_test : n_test + n_val]] = "val"
-    return _apply_buffer(split, x, y, config.buffer_m)
+    return _check_sides(_apply_buffer(split, x, y, config.buffer_m), split, config)
+
+
+def _check_sides(out: np.ndarray, before: np.ndarray, config: SplitConfig) -> np.ndarray:
+    """``out``, unless a side asked for (a fraction above 0) got no panorama: then one error saying why.
+
+    Too few panoramas round a side's share to 0, and a buffer wider than a side's strip (``val`` lies
+    between ``test`` and ``train``) swallows it; either way training or evaluation would fail later.
+    """
+    wanted = {"test": config.test_fraction, "val": config.val_fraction,
+              "train": 1.0 - config.test_fraction - config.val_fraction}
+    for side, fraction in wanted.items():
+        if fraction > 0 and not (out == side).any():
+            had = int((before == side).sum())
+            why = (f"{had} panorama(s) before the buffer, all within {config.buffer_m:g} m of another side"
+                   if had else f"{fraction:g} of {len(out)} panorama(s) rounds to none")
+            fix = "smaller test and val fractions" if side == "train" else f"a larger {side} fraction"
+            raise InputError(f"no panorama is left for {side} ({why}); use more panoramas, {fix} or a smaller buffer")
+    return out
 
 
 def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_val: int, block_m: float) -> np.ndarray:
@@ -134,10 +153,33 @@ def _apply_buffer(split: np.ndarray, x: np.ndarray, y: np.ndarray, buffer_m: flo
     return out
 
 
-def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) -> dict[str, dict[str, int]]:
+def _shared_ways(views: pd.DataFrame) -> dict[str, dict[str, int]]:
+    """OSM ways that labelled (``status == "ok"``) views of two sides both stand on, per pair of sides.
+
+    A split by position cannot avoid them (a long street crosses the boundary); reported, not removed:
+    ``{"train/test": {"ways": n, "views": test-side views on them}, ...}`` (views of the second side).
+    """
+    if "way_id" not in views.columns or "status" not in views.columns:
+        return {}
+    ok = views[(views["status"] == "ok") & views["way_id"].notna()]
+    ways = {s: set(ok.loc[ok["split"] == s, "way_id"]) for s in ("train", "val", "test")}
+    out = {}
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        shared = ways[a] & ways[b]
+        out[f"{a}/{b}"] = {"ways": len(shared), "views": int(((ok["split"] == b) & ok["way_id"].isin(shared)).sum())}
+    return out
+
+
+def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) -> dict[str, dict]:
     """Write a ``split`` column into ``DIR/views.parquet`` (atomically) and ``DIR/split.json``.
 
-    Returns counts of panoramas and views per side.
+    Returns counts of panoramas and views per side, and the OSM ways shared between sides
+    (:func:`_shared_ways`).
+
+    Raises
+    ------
+    InputError
+        A side with a non-zero fraction gets no panorama (too few panoramas, or a buffer wider than it).
     """
     root = Path(dataset_dir)
     path = root / "views.parquet"
@@ -163,6 +205,7 @@ def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) 
     counts = {
         "panoramas": {k: int(v) for k, v in sides.value_counts().sort_index().items()},
         "views": {k: int(v) for k, v in views["split"].value_counts().sort_index().items()},
+        "shared_ways": _shared_ways(views),
     }
     write_json_atomic(root / "split.json", {"config": asdict(config), "counts": counts})
     return json.loads(json.dumps(counts))
