@@ -119,7 +119,15 @@ def test_rebuild_is_byte_identical_and_resume_loses_nothing(world, tmp_path):
     assert again.resumed_chunks == 2
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     done = build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg)
+    assert done.already_complete and done.views == 60 and done.source_changed == ""
+    # A complete build is not redone in place: a source that gained a panorama is said, not silently ignored.
+    cv2.imwrite(str(folder / "panos" / "p99.jpg"), cv2.cvtColor(_pano_image(99), cv2.COLOR_RGB2BGR))
+    lat, lon = latlon(1.5, 66)
+    with open(folder / "panoramas.csv", "a") as f:
+        f.write(f"p99,panos/p99.jpg,{lat:.9f},{lon:.9f},0.0,2020-05,\n")
+    done = build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg)
     assert done.already_complete and done.views == 60
+    assert "complete with 10 panoramas, the source now has 11" in done.source_changed
 
 
 def test_resume_after_the_source_changed_rebuilds_the_shifted_chunks(world, tmp_path):
@@ -180,6 +188,7 @@ def test_bad_panoramas_are_skipped_with_reasons(world, tmp_path):
     assert set(skipped["pano_id"]) == {"trunc", "wide", "black"}
     names = {p.name for p in out.rglob("*")}
     assert not any(".." in n for n in names) and not (tmp_path / "x_00.jpg").exists()
+    assert build_dataset(LocalFolderSource(root), net, out, BuildConfig(views_per_pano=2)).source_changed == ""
 
 
 def test_cli_build_split_show(world, tmp_path, capsys):

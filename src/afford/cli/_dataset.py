@@ -69,6 +69,8 @@ def register(app: typer.Typer) -> None:
         console.print(f"{out}: {result.views:,} views of {result.panoramas:,} panoramas, {what}"
                       + (f"; {len(result.skipped)} panoramas skipped (see skipped.csv)" if result.skipped else ""),
                       soft_wrap=True)
+        if result.source_changed:
+            console.print(f"[yellow]{result.source_changed}[/yellow]", soft_wrap=True)
         print_label_summary(summarize(views), title=f"{out}: labels")
 
     @app.command("split")

@@ -127,6 +127,7 @@ class BuildResult:
     skipped: list[tuple[str, str]] = field(default_factory=list)
     resumed_chunks: int = 0
     already_complete: bool = False
+    source_changed: str = ""  # set when a complete build's source now holds another number of panoramas
 
 
 def yaw_offsets(pano: Panorama, network: RoadNetwork | None, config: BuildConfig) -> np.ndarray:
@@ -198,6 +199,12 @@ def build_dataset(
         result.already_complete = True
         views = pd.read_parquet(out / "views.parquet")
         result.views, result.panoramas = len(views), int(views["pano_id"].nunique())
+        counts = json.loads((out / "dataset.json").read_text(encoding="utf-8")).get("counts", {})
+        built = int(counts.get("panoramas", result.panoramas)) + int(counts.get("skipped_panoramas", 0))
+        if hasattr(source, "__len__") and len(source) != built:  # a complete build is never redone in place
+            result.source_changed = (f"{out} is complete with {built:,} panoramas, the source now has {len(source):,}: "
+                                     "build into a new folder to include the change")
+            log.warning("%s", result.source_changed)
         return result
     parts = out / ".build"
     cropper = Cropper(config.crop)
