@@ -161,6 +161,34 @@ def test_human_answers_are_compared_on_their_rows(tmp_path, run_dir, toy):
     assert (tmp_path / "rep" / "figures" / "accuracy_bars.png").is_file()
 
 
+def test_human_answers_are_scored_as_given_and_beside_the_documented_baseline():
+    from afford.evaluate import _human_block
+    from afford.evaluate.metrics import Baseline
+
+    # a perfect human is perfect whatever threshold was tuned for the model's probabilities
+    true = np.r_[np.zeros(20), np.ones(20)]
+    zero = Baseline("wrong_way", "binary", 0.0, "train majority class", 10, 0.9)
+    for th in (0.0, np.nextafter(1.0, 2.0), 0.3):
+        h = _human_block("wrong_way", true, np.linspace(0, 1, 40), true.copy(), zero, None, FAST, th)
+        assert h["metrics"]["balanced_accuracy"]["human"]["value"] == 1.0, th
+    # lanes: the baseline's accuracy is the majority class's (1), its MAE the median class's (2)
+    y = np.repeat([1.0, 2.0, 3.0], [45, 43, 12])
+    lanes = Baseline("num_lanes", "ordinal", 2.0, "train median class", 100, 0.45, class_value=1.0)
+    h = _human_block("num_lanes", y, y, y, lanes, None, FAST, 0.5)
+    assert h["metrics"]["accuracy"]["baseline"] == pytest.approx(0.45)
+    assert h["metrics"]["mae_lanes"]["baseline"] == pytest.approx((45 + 12) / 100)
+
+
+def test_command_line_spells_out_every_setting_exactly():
+    from afford.cli._evaluate import _parse_threshold
+    from afford.evaluate import command_line
+
+    config = EvaluateConfig(threshold=0.123456789, confidence=0.9)
+    cmd = command_line("r", "d", "o", config)
+    assert "--threshold 0.123456789" in cmd and "--confidence 0.9 " in cmd and "--batch-size 64 " in cmd
+    assert _parse_threshold(cmd.split("--threshold ")[1].split()[0]) == config.threshold
+
+
 def test_read_human_rejects_bad_files(tmp_path):
     p = tmp_path / "h.csv"
     p.write_text("view_id,num_lanes,wrong_way,heading_angle\na,2,0,350\nb,,1,-12.5\n")
@@ -205,6 +233,23 @@ def test_bad_input_gives_one_clear_error_each(tmp_path, run_dir, toy):
         evaluate(run_dir, no_test, out=tmp_path / "r", config=FAST)
     res = evaluate(run_dir, no_test, out=tmp_path / "r", config=FAST, baseline_dataset=toy)
     assert res["n_baseline_train"] == int((views["split"] == "train").sum())
+
+
+def test_a_run_without_its_checkpoint_or_with_another_models_gives_one_clear_error(tmp_path, run_dir, toy):
+    import shutil
+
+    no_ckpt, other = tmp_path / "no-ckpt", tmp_path / "other"
+    for d in (no_ckpt, other):
+        d.mkdir()
+    shutil.copy(run_dir / "config.json", no_ckpt)
+    with pytest.raises(DataNotFoundError, match=r"best\.pt: no such checkpoint"):
+        evaluate(no_ckpt, toy, out=tmp_path / "r1", config=FAST)
+    config = json.loads((run_dir / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**config, "model": "paper"}))
+    shutil.copy(run_dir / "best.pt", other)
+    with pytest.raises(InputError, match="checkpoint is for model 'afford-net' but the run expects model 'paper'"):
+        evaluate(other, toy, out=tmp_path / "r2", config=FAST)
+    assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()  # no partial output
 
 
 def test_cli_errors_are_one_line_exit_2(tmp_path, run_dir, toy, capsys):

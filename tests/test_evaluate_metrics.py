@@ -110,6 +110,43 @@ def test_majority_baseline_has_balanced_accuracy_one_half():
     assert res["confusion_matrix"]["baseline"] == [[16, 0], [24, 0]]
 
 
+def test_a_resample_that_misses_a_class_leaves_balanced_accuracy_undefined():
+    # 30 panoramas of 4 views, wrong way in 3 of them (as rare as on real SF): 5 % of the panorama
+    # resamples draw none. Their balanced accuracy is undefined, not the recall of the one class left
+    # (that scored the constant baseline 1.0 there, stretched its CI to [0.5, 1.0] and the difference's
+    # to [-0.14, 0.33], so a model at 0.80 against 0.5 was "not better").
+    rng = np.random.default_rng(1)
+    groups = np.repeat(np.arange(30), 4)
+    true = np.zeros(120)
+    true[:12] = 1
+    proba = np.clip(0.3 * true + rng.uniform(0, 0.6, 120), 0, 1)
+    b = Baseline("wrong_way", "binary", 0.0, "train majority class", 100, 0.9, class_counts={"0": 90, "1": 10})
+    res = evaluate_task("wrong_way", true, proba, b, groups=groups, boot=BOOT)
+    bal = res["metrics"]["balanced_accuracy"]
+    assert bal["baseline"]["ci"] == [0.5, 0.5]
+    assert bal["difference"]["ci"][0] > 0 and res["beats_baseline"]
+    # lanes: a constant scores 1/K in every resample too, with 3 lanes rare
+    lanes = Baseline("num_lanes", "ordinal", 2.0, "train median class", 100, 0.5, class_value=2.0)
+    y = np.repeat([1.0, 2.0, 3.0], [50, 62, 8])
+    res = evaluate_task("num_lanes", y, np.full(120, 2.0), lanes, groups=groups, boot=BOOT)
+    assert res["metrics"]["balanced_accuracy"]["baseline"]["ci"] == pytest.approx([1 / 3, 1 / 3])
+
+
+def test_the_baseline_is_not_cut_at_the_models_threshold():
+    # A tuned threshold can be "never 1" (just above 1.0) or 0.0; the majority class stays itself.
+    b = Baseline("drivable_heading", "binary", 1.0, "train majority class", 100, 0.9, class_counts={"0": 10, "1": 90})
+    true = np.r_[np.ones(90), np.zeros(10)]
+    proba = np.r_[np.full(90, 0.9), np.full(10, 0.1)]
+    for th in (np.nextafter(1.0, 2.0), 0.0, 0.5):
+        res = evaluate_task("drivable_heading", true, proba, b, threshold=th, boot=BOOT)
+        assert res["metrics"]["accuracy"]["baseline"]["value"] == pytest.approx(0.9)
+        assert res["metrics"]["recall"]["baseline"]["value"] == pytest.approx(1.0)
+        assert res["confusion_matrix"]["baseline"] == [[0, 10], [0, 90]]
+    zero = Baseline("drivable_heading", "binary", 0.0, "train majority class", 100, 0.9)
+    res = evaluate_task("drivable_heading", true, proba, zero, threshold=0.0, boot=BOOT)
+    assert res["confusion_matrix"]["baseline"] == [[10, 0], [90, 0]]
+
+
 def test_a_binary_task_with_one_class_is_not_scoreable(tmp_path):
     # As bike lane on real SF: no view has one, and balanced accuracy would read 1.0 for everyone.
     from afford.evaluate.report import compare_runs

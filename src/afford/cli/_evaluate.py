@@ -19,6 +19,7 @@ def register(app: typer.Typer) -> None:
         which: str = typer.Option("best", "--which", help="Checkpoint: best or last."),
         resamples: int = typer.Option(2000, "--resamples", help="Bootstrap resamples (>= 1000)."),
         seed: int = typer.Option(0, "--seed", help="Bootstrap seed (same seed, same CIs)."),
+        confidence: float = typer.Option(0.95, "--confidence", help="Two-sided level of the percentile CIs."),
         cluster: str = typer.Option("auto", "--cluster", help="Resample panoramas (pano), views (none), or pano when pano_id exists (auto)."),
         threshold: str = typer.Option("0.5", "--threshold", help="Probability at or above which a binary affordance is 1, or 'val': per task, the one maximising balanced accuracy on the val split."),
         human: Path | None = typer.Option(None, "--human", help="CSV of human answers: view_id + task columns in label units."),
@@ -34,7 +35,7 @@ def register(app: typer.Typer) -> None:
         from afford.evaluate import evaluate as run_evaluate
         from afford.evaluate.metrics import predictions_collapsed
 
-        config = EvaluateConfig(split=split, which=which, n_resamples=resamples, seed=seed, confidence=0.95,
+        config = EvaluateConfig(split=split, which=which, n_resamples=resamples, seed=seed, confidence=confidence,
                                 cluster=cluster, threshold=_parse_threshold(threshold), batch_size=batch_size, n_examples=examples,
                                 figures=figures)  # type: ignore[arg-type]
         command = command_line(run, dataset, out, config, human=human, baseline_dataset=baseline_dataset)

@@ -34,9 +34,11 @@ from afford._io import atomic_open, atomic_path, write_json_atomic
 from afford.evaluate.metrics import (
     ACCURACY_METRIC,
     METRICS,
+    Baseline,
     BootstrapConfig,
     Cluster,
     angular_error_deg,
+    baseline_scorer,
     compare,
     evaluate_task,
     fit_baseline,
@@ -325,20 +327,21 @@ def _row_error(kind: str, true: np.ndarray, pred: np.ndarray, lanes_proba: np.nd
 
 
 def _human_block(
-    task: str, true: np.ndarray, pred: np.ndarray, human: np.ndarray, base_pred: np.ndarray,
+    task: str, true: np.ndarray, pred: np.ndarray, human: np.ndarray, baseline: Baseline,
     groups: np.ndarray | None, cfg: EvaluateConfig, threshold: float,
 ) -> dict[str, Any]:
+    """Human vs model (and the baseline) on the views the person answered; ``threshold`` cuts the model only."""
     kind = BY_NAME[task].kind
     n = len(true)
     cmp = compare(
-        scorer_for(kind, true, human, threshold),
+        scorer_for(kind, true, human, 0.5),  # answers are 0/1 already: the model's (tuned) threshold is not theirs
         scorer_for(kind, true, pred, threshold),
         n,
         groups=groups,
         boot=cfg.bootstrap,
         seed=task_seed(cfg.seed + 1, task),
     )
-    base = scorer_for(kind, true, base_pred, threshold)(np.ones((1, n)))
+    base = baseline_scorer(kind, true, baseline)(np.ones((1, n)))
     metrics = {
         k: {
             "human": v["model"],
@@ -485,12 +488,14 @@ def command_line(
 
     parts = ["afford", "evaluate", str(run_dir), "--dataset", str(dataset), "--out", str(out),
              "--split", config.split, "--which", config.which, "--resamples", str(config.n_resamples),
-             "--seed", str(config.seed), "--cluster", config.cluster, "--threshold", config.threshold if isinstance(config.threshold, str) else f"{config.threshold:g}"]
+             "--seed", str(config.seed), "--confidence", repr(float(config.confidence)), "--cluster", config.cluster,
+             "--threshold", config.threshold if isinstance(config.threshold, str) else repr(float(config.threshold))]
     if human is not None:
         parts += ["--human", str(human)]
     if baseline_dataset is not None:
         parts += ["--baseline-dataset", str(baseline_dataset)]
-    parts += ["--examples", str(config.n_examples), "--figures" if config.figures else "--no-figures"]
+    parts += ["--batch-size", str(config.batch_size), "--examples", str(config.n_examples),
+              "--figures" if config.figures else "--no-figures"]
     return shlex.join(parts)
 
 
@@ -619,7 +624,7 @@ def evaluate(
             ans = human_df[task].reindex(rows["view_id"].astype(str)).to_numpy()[mask]
             have = np.isfinite(ans)
             if have.any():
-                res["human"] = _human_block(task, true[have], pred[have], ans[have], baseline.predict(int(have.sum())),
+                res["human"] = _human_block(task, true[have], pred[have], ans[have], baseline,
                                             None if g is None else g[have], config, thresholds[task])
         results[task] = res
         if config.figures:

@@ -232,15 +232,20 @@ def _distance_scorer(true: np.ndarray, pred: np.ndarray) -> ScoreFn:
 
 
 def _class_rates(W: np.ndarray, true: np.ndarray, pred: np.ndarray, classes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Accuracy and balanced accuracy (mean recall over the classes present in the resample)."""
+    """Accuracy and balanced accuracy (mean recall over the classes present in the evaluated rows).
+
+    A resample that draws no view of one of those classes has an undefined balanced accuracy (NaN,
+    left out of the interval) rather than the mean over the classes it happens to hold: that would
+    score a constant predictor 1.0 or 0.0 instead of 1/K in those resamples and widen every interval.
+    """
     correct = (true == pred).astype(np.float64)
     recalls = []
     for c in classes:
         is_c = (true == c).astype(np.float64)
-        recalls.append(_ratio(W @ (correct * is_c), W @ is_c))
-    rec = np.stack(recalls, axis=1)
-    defined = np.isfinite(rec)
-    balanced = _ratio(np.where(defined, rec, 0.0).sum(axis=1), defined.sum(axis=1).astype(np.float64))
+        if is_c.any():
+            recalls.append(_ratio(W @ (correct * is_c), W @ is_c))
+    # NaN where a resample lacks a class (and where no row holds one of ``classes``)
+    balanced = np.stack(recalls, axis=1).mean(axis=1) if recalls else np.full(len(W), np.nan)
     return _wmean(W, correct), balanced
 
 
@@ -491,6 +496,21 @@ def _scorer(kind: str, true: np.ndarray, pred: np.ndarray, threshold: float) -> 
     return _binary_scorer(true, pred, threshold)
 
 
+def baseline_scorer(kind: str, true: np.ndarray, baseline: Baseline) -> ScoreFn:
+    """The scorer of ``baseline`` on the rows labelled ``true``.
+
+    Lanes: the MAE of the median class, the accuracies of the majority class. Binary: the constant
+    class as it is, never cut at the model's threshold (a tuned threshold can be 0 or just above 1,
+    which would turn the majority class into the other one).
+    """
+    n = len(true)
+    score = _scorer(kind, true, baseline.predict(n), 0.5)
+    if kind != "ordinal":
+        return score
+    class_score = _scorer(kind, true, baseline.predict_class(n), 0.5)
+    return lambda W: {**class_score(W), "mae_lanes": score(W)["mae_lanes"]}
+
+
 def _check_pred(task: str, kind: str, pred: np.ndarray) -> None:
     bad = ~np.isfinite(pred)
     if bad.any():
@@ -635,14 +655,9 @@ def evaluate_task(
     use_groups = groups if (groups is not None and boot.cluster != "none") else None
     if boot.cluster == "pano" and groups is None:
         raise InputError("cluster bootstrap by panorama needs a pano_id per view")
-    base_pred, base_class = baseline.predict(n), baseline.predict_class(n)
-    base_score = _scorer(info.kind, true, base_pred, threshold)
-    if info.kind == "ordinal":  # MAE of the median class, accuracies of the majority class
-        mae_score, class_score = base_score, _scorer(info.kind, true, base_class, threshold)
-        base_score = lambda W: {**class_score(W), "mae_lanes": mae_score(W)["mae_lanes"]}  # noqa: E731
     metrics = compare(
         _scorer(info.kind, true, pred, threshold),
-        base_score,
+        baseline_scorer(info.kind, true, baseline),
         n,
         groups=use_groups,
         boot=boot,
@@ -668,7 +683,7 @@ def evaluate_task(
                                  f"{MIN_RESAMPLING_UNITS} needed): no confidence interval, no verdict")
     if info.kind in ("ordinal", "binary"):
         classes = NUM_LANES_CLASSES if info.kind == "ordinal" else (0, 1)
-        hard, base_hard = _hard(info.kind, pred, threshold), _hard(info.kind, base_class, threshold)
+        hard, base_hard = _hard(info.kind, pred, threshold), baseline.predict_class(n)
         result["class_balance"] = {str(c): int((true == c).sum()) for c in classes}
         if baseline.class_counts and len(true):
             # total variation distance between the train and evaluated class shares: a constant
