@@ -180,18 +180,24 @@ def test_resume_after_a_crash_mid_epoch_gives_the_same_weights(full_run, small, 
     assert (out / "metrics.csv").read_text() == (full_run[0] / "metrics.csv").read_text()
 
 
-def test_ctrl_c_saves_the_current_step_and_resume_matches(full_run, small, tmp_path):
+@pytest.mark.parametrize("at_step", [4, 7])  # in the first epoch (5 steps each), and in the second
+def test_ctrl_c_saves_the_current_step_and_resume_matches(full_run, small, tmp_path, at_step):
     out = tmp_path / "run"
 
     def interrupt(step):
-        if step == 4:
+        if step == at_step:
             os.kill(os.getpid(), signal.SIGINT)
 
     with pytest.raises(KeyboardInterrupt):
         train(small, _cfg(checkpoint_every=0), out, progress=False, on_step=interrupt)
-    assert load_checkpoint(out / "last.pt")["step"] == 4
+    assert load_checkpoint(out / "last.pt")["step"] == at_step
+    stopped = pd.read_csv(out / "metrics.csv")  # the validation at the stop is shown...
+    assert list(stopped["step"])[-2:] == [at_step, at_step] and (out / "best.pt").is_file()
     train(small, _cfg(checkpoint_every=0), out, resume=True, progress=False)
     assert _same(_weights(out / "last.pt"), _weights(full_run[0] / "last.pt"))
+    # ...but not recorded: no second row for the cut epoch, and best.pt is the uninterrupted run's
+    assert (out / "metrics.csv").read_text() == (full_run[0] / "metrics.csv").read_text()
+    assert _same(_weights(out / "best.pt"), _weights(full_run[0] / "best.pt"))
 
 
 def test_max_minutes_stops_with_best_last_and_metrics_then_resumes(full_run, small, tmp_path):
@@ -199,10 +205,55 @@ def test_max_minutes_stops_with_best_last_and_metrics_then_resumes(full_run, sma
     result = train(small, _cfg(max_minutes=1e-6), out, progress=False)
     assert result.stopped_early and result.step == 1
     assert (out / "best.pt").is_file() and (out / "last.pt").is_file()
-    assert len(pd.read_csv(out / "metrics.csv")) == 2
+    stopped = pd.read_csv(out / "metrics.csv")
+    assert len(stopped) == 2
     done = train(small, _cfg(), out, resume=True, progress=False)
     assert not done.stopped_early and done.epochs_done == 2
     assert _same(_weights(out / "last.pt"), _weights(full_run[0] / "last.pt"))
+    assert (out / "metrics.csv").read_text() == (full_run[0] / "metrics.csv").read_text()
+    # best.pt: the lowest validation of this run, the budget stop's included (it was a result of the run)
+    val = pd.concat([stopped, pd.read_csv(out / "metrics.csv")], ignore_index=True).query("split == 'val'")
+    assert load_checkpoint(out / "best.pt")["step"] == val.loc[val["total"].idxmin(), "step"]
+
+
+def test_a_time_budget_stop_mid_epoch_competes_for_best_pt(small, tmp_path, monkeypatch):
+    # Unlike Ctrl-C (made to be resumed), the time budget ends the run: its last state is a result.
+    import afford.train.loop as loop
+
+    steps, original = [], loop._StopFlag.requested
+
+    def budget_ends_at_step_7(self):
+        self.stopped = self.stopped or (bool(steps) and steps[-1] == 7)
+        return original(self)
+
+    monkeypatch.setattr(loop._StopFlag, "requested", budget_ends_at_step_7)
+    out = tmp_path / "run"
+    result = train(small, _cfg(checkpoint_every=0), out, progress=False, on_step=steps.append)
+    assert result.stopped_early and result.step == 7
+    val = pd.read_csv(out / "metrics.csv").query("split == 'val'")
+    assert list(val["step"]) == [5, 7]  # epoch 1's end, then the stop in epoch 2
+    best = val.loc[val["total"].idxmin()]
+    assert load_checkpoint(out / "best.pt")["step"] == best["step"]
+    assert result.best_val == pytest.approx(best["total"], rel=1e-4)
+
+
+def test_a_kill_between_last_pt_and_metrics_csv_loses_no_rows(full_run, small, tmp_path, monkeypatch):
+    import afford.train.loop as loop
+
+    original = loop._write_metrics
+
+    def killed_after_the_last_epochs_checkpoint(path, history, tasks):
+        if len(history) == 4:  # the final epoch's rows: last.pt already says the run is done
+            raise _Crash
+        original(path, history, tasks)
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(loop, "_write_metrics", killed_after_the_last_epochs_checkpoint)
+    with pytest.raises(_Crash):
+        train(small, _cfg(), out, progress=False)
+    monkeypatch.setattr(loop, "_write_metrics", original)
+    train(small, _cfg(), out, resume=True, progress=False)  # nothing left to train
+    assert (out / "metrics.csv").read_text() == (full_run[0] / "metrics.csv").read_text()
 
 
 def test_resume_refuses_a_different_config(full_run, small, tmp_path):
@@ -362,6 +413,48 @@ def test_augmentations_keep_shape_and_range(mode):
     torch.manual_seed(0)
     assert torch.equal(build_augmentation(mode)(x.clone()), y)  # seeded: reproducible
     assert build_augmentation("none") is None
+
+
+def test_paper_augmentation_warps_as_keras_apply_affine_transform():
+    """Keras's matrix (rotation @ shift @ shear @ zoom about the centre, output -> input pixels), sampled
+    like scipy.ndimage.affine_transform(order=1, mode="nearest"), which Keras calls."""
+    from scipy import ndimage
+
+    from afford.train.augment import keras_affine_matrix, warp_output_to_input
+
+    theta, tx, ty, shear, zx, zy = 17.0, 3.0, -4.0, 0.2, 1.2, 0.85  # degrees, pixels (rows, cols), factors
+    t, s = np.deg2rad(theta), np.deg2rad(shear)
+    keras = (np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+             @ np.array([[1, 0, tx], [0, 1, ty], [0, 0, 1]])
+             @ np.array([[1, -np.sin(s), 0], [0, np.cos(s), 0], [0, 0, 1]])
+             @ np.diag([zx, zy, 1.0]))  # fmt: skip
+    h, w = 20, 24
+    centre, back = np.eye(3), np.eye(3)
+    centre[:2, 2], back[:2, 2] = (h / 2 - 0.5, w / 2 - 0.5), (0.5 - h / 2, 0.5 - w / 2)
+    keras = centre @ keras @ back  # Keras's transform_matrix_offset_center
+    img = np.random.default_rng(0).random((3, h, w))
+    expected = np.stack([ndimage.affine_transform(c, keras[:2, :2], keras[:2, 2], order=1, mode="nearest") for c in img])
+    m = keras_affine_matrix(*(torch.tensor([v], dtype=torch.float64) for v in (theta, tx, ty, shear, zx, zy)), h, w)
+    assert np.allclose(m[0].numpy(), keras)
+    assert np.allclose(warp_output_to_input(torch.from_numpy(img)[None], m)[0].numpy(), expected, atol=1e-10)
+
+
+def test_paper_augmentation_zoom_factors_scale_output_to_input_like_keras():
+    """zoom_range 0.2: zx, zy ~ U(0.8, 1.2) map OUTPUT to input coordinates, so the content is scaled by
+    1/z in [0.83, 1.25] (kornia's scale would be the forward factor, in [0.8, 1.2])."""
+    n, size = 2000, 16
+    ramp = torch.linspace(0.0, 1.0, size)
+    coords = torch.stack([ramp[:, None].expand(size, size), ramp[None, :].expand(size, size), torch.zeros(size, size)])
+    torch.manual_seed(0)
+    out = build_augmentation("paper")(coords.expand(n, 3, size, size).clone())
+    # channel 0 / 1 now hold the input row / column each output pixel came from: the local Jacobian
+    # (bilinear interpolation of a linear ramp is exact away from the border) is the output -> input matrix.
+    c = size // 2
+    jac = torch.stack([torch.stack([out[:, k, c + 1, c] - out[:, k, c, c], out[:, k, c, c + 1] - out[:, k, c, c]], -1)
+                       for k in (0, 1)], -2) * (size - 1)  # fmt: skip  (the ramps run 0..1 over size - 1 pixels)
+    det = torch.linalg.det(jac.double())  # = zx * zy * cos(shear): the output -> input area factor
+    assert det.min() >= 0.8**2 - 1e-3 and det.max() <= 1.2**2 + 1e-3
+    assert det.mean() == pytest.approx(1.0, abs=0.012)  # E[zx zy] = 1; with the factors inverted it is 1.028
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -66,7 +66,9 @@ class TrainResult:
     run_dir
         The run folder.
     best_val
-        Lowest validation loss seen (sum of the task losses; summed over tasks for a single-task run).
+        Lowest validation loss at an epoch's end or a ``max_minutes`` stop, that of ``best.pt`` (sum of the
+        task losses; summed over tasks for a single-task run); where a Ctrl-C came before the first epoch
+        ended, the loss at the stop.
     epochs_done
         Epochs completed (the fewest over a single-task run's members).
     step
@@ -223,6 +225,8 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
     if ckpt is not None:
         optimizer.load_state_dict(ckpt["optimizer"])  # moves the state onto the parameters' device
         _restore_rng(ckpt["rng"])
+        if dist.rank == 0:  # a kill between last.pt and metrics.csv (even at the last epoch) loses no rows
+            _write_metrics(out / "metrics.csv", pos.history, config.tasks)
     net = _wrap(model, config, dist)
     augment = build_augmentation(config.augment)
     augment = augment.to(device) if augment is not None else None
@@ -235,6 +239,7 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
             save_checkpoint(out / name, _checkpoint(model, optimizer, config, pos))
 
     stop, last_save = _StopFlag(deadline), time.monotonic()
+    stopped_val = math.inf  # validation loss where a stop cut the first epoch short (best.pt until an epoch ends)
     try:
         with stop.catch_signals(), _progress_bar(console, show) as bar:
             while pos.epoch < config.epochs and not stop.stopped:
@@ -273,7 +278,8 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                 # End of the epoch, or of the time budget / Ctrl-C mid-epoch: validate, record, keep best and last.
                 bar.remove_task(bar_task)
                 epoch_label = pos.epoch + 1
-                if pos.batch >= n_batches:
+                epoch_done = pos.batch >= n_batches
+                if epoch_done:
                     pos.epoch, pos.batch = pos.epoch + 1, 0
                 if config.precise_bn:
                     _precise_bn(model, cache.array, train_rows, config, dist, device, cuda)
@@ -281,18 +287,29 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                     _share_rank0_bn_stats(model, dist)
                 val = _validate(model, cache.array, labels, val_rows, config, dist, device, cuda)
                 rows_out = _metric_rows(epoch_label, pos.step, pos.sums, val, config.tasks)
-                pos.history += rows_out
-                if pos.batch == 0:
-                    pos.sums = {}
                 _log_tensorboard(writer, rows_out, pos.step)
-                if val["total"] < pos.best_val:
-                    pos.best_val = val["total"]
+                # Only finished epochs enter last.pt's history (metrics.csv shows a stop's validation until
+                # its epoch finishes). A Ctrl-C stop, made to be resumed, is best.pt only while no epoch has
+                # finished, so a resumed run writes the best.pt of an uninterrupted one; a stop by the time
+                # budget (--max-minutes) is the run's result, so its state competes for best.pt.
+                budget_stop = not epoch_done and not dist.any(stop.interrupted)
+                if epoch_done or budget_stop:
+                    if epoch_done:
+                        pos.history += rows_out
+                        pos.sums = {}
+                    if val["total"] < pos.best_val:
+                        pos.best_val = val["total"]
+                        save("best.pt")
+                elif not pos.history:
+                    stopped_val = val["total"]
                     save("best.pt")
                 save("last.pt")
                 last_save = time.monotonic()
                 if dist.rank == 0:
-                    _write_metrics(out / "metrics.csv", pos.history, config.tasks)
-                    console.print(f"epoch {epoch_label}: val loss {val['total']:.4f} (best {pos.best_val:.4f})")
+                    _write_metrics(out / "metrics.csv", pos.history + ([] if epoch_done else rows_out), config.tasks)
+                    best = min(pos.best_val, stopped_val)
+                    when = "" if epoch_done else f" (stopped at batch {pos.batch} of {n_batches})"
+                    console.print(f"epoch {epoch_label}{when}: val loss {val['total']:.4f} (best {best:.4f})")
                 if not stop.stopped and dist.any(stop.requested()):  # asked for during validation: no new epoch
                     stop.stopped = True
     finally:
@@ -301,7 +318,8 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
     if stop.interrupted:
         console.print(f"stopped at epoch {pos.epoch + 1}, step {pos.step}; continue with --resume")
         raise KeyboardInterrupt
-    return TrainResult(out, pos.best_val, pos.epoch, pos.step, pos.epoch < config.epochs, model.eval())
+    best = min(pos.best_val, stopped_val)
+    return TrainResult(out, best, pos.epoch, pos.step, pos.epoch < config.epochs, model.eval())
 
 
 # ----------------------------------------------------------------------------- setup

@@ -3,7 +3,7 @@
 A run folder ``RUN/`` holds::
 
     config.json    the frozen TrainConfig (model, tasks, input_size, loss, dataset + views.parquet hash...)
-    best.pt        checkpoint with the lowest validation loss so far
+    best.pt        checkpoint with the lowest validation loss at an epoch's end or a --max-minutes stop (a Ctrl-C: first epoch only)
     last.pt        the latest state (epoch end, mid-epoch checkpoint, or where --max-minutes stopped)
     metrics.csv    one row per (epoch, split): per-task losses and their total
     tb/            TensorBoard events
