@@ -237,6 +237,27 @@ def test_a_time_budget_stop_mid_epoch_competes_for_best_pt(small, tmp_path, monk
     assert result.best_val == pytest.approx(best["total"], rel=1e-4)
 
 
+def test_a_diverging_run_stops_with_one_clear_error_and_a_finite_last_pt(small, tmp_path, monkeypatch):
+    original = torch.optim.RMSprop.step
+
+    def blows_up_after_step_4(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        self._afford_steps = getattr(self, "_afford_steps", 0) + 1
+        if self._afford_steps > 4:
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].fill_(float("nan"))
+        return out
+
+    monkeypatch.setattr(torch.optim.RMSprop, "step", blows_up_after_step_4)
+    out = tmp_path / "run"
+    with pytest.raises(InputError, match=r"training diverged: .* at step \d+ .*try a lower --lr \(now 0.001\)"):
+        train(small, _cfg(checkpoint_every=3), out, progress=False)
+    ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["step"] == 3 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    assert main(["train", str(small), "--out", str(tmp_path / "cli"), "--model", "afford-net", "--input-size", "32",
+                 "--epochs", "1", "--batch-size", "8", "--quiet"]) == 2
+
+
 def test_a_kill_between_last_pt_and_metrics_csv_loses_no_rows(full_run, small, tmp_path, monkeypatch):
     import afford.train.loop as loop
 

@@ -234,7 +234,14 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
     n_batches = _n_batches(math.ceil(len(train_rows) / dist.world), local_batch)
     writer = _tensorboard(out, pos.step) if dist.rank == 0 else None
 
+    def diverged(where: str) -> InputError:
+        return InputError(f"training diverged: {where} at step {pos.step} (epoch {pos.epoch + 1}); last.pt holds the "
+                          f"last finite state; try a lower --lr (now {config.lr:g})", path=out)
+
     def save(name: str) -> None:
+        # Checked on every process (DDP keeps the weights equal), so all stop together; never saves NaN weights.
+        if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+            raise diverged("a weight is not finite")
         if dist.rank == 0:
             save_checkpoint(out / name, _checkpoint(model, optimizer, config, pos))
 
@@ -264,6 +271,8 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                     bar.update(bar_task, completed=pos.batch)
                     if pos.step % 10 == 0:  # reading the loss waits for the device: not every step
                         value = float(total.detach())
+                        if not math.isfinite(value):  # the same on every process (global-batch losses)
+                            raise diverged(f"the training loss is {value}")
                         bar.update(bar_task, description=f"epoch {pos.epoch + 1}/{config.epochs} loss {value:.4f}")
                         if writer is not None:
                             writer.add_scalar("train/total_loss_step", value, pos.step)
@@ -286,6 +295,8 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                 elif dist.world > 1 and not cuda:
                     _share_rank0_bn_stats(model, dist)
                 val = _validate(model, cache.array, labels, val_rows, config, dist, device, cuda)
+                if not math.isfinite(val["total"]):
+                    raise diverged(f"the validation loss is {val['total']}")
                 rows_out = _metric_rows(epoch_label, pos.step, pos.sums, val, config.tasks)
                 _log_tensorboard(writer, rows_out, pos.step)
                 # Only finished epochs enter last.pt's history (metrics.csv shows a stop's validation until
