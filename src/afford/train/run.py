@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path
+from afford._io import atomic_open
 from afford.dataset.reader import resize_images
 from afford.models import AffordanceModel, create_model
 from afford.train.config import TrainConfig
@@ -39,9 +39,9 @@ log = logging.getLogger(__name__)
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """``torch.save`` to a temporary file, then rename: a kill at any moment leaves the old or the new file."""
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    """``torch.save`` to a temporary file, fsync, then rename: a kill (or an OS crash) at any moment leaves the old or the new file."""
+    with atomic_open(path, "wb") as f:
+        torch.save(state, f)
 
 
 def load_checkpoint(path: str | Path, *, config: TrainConfig | None = None) -> dict[str, Any]:
