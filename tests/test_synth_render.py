@@ -156,6 +156,47 @@ def test_renders_from_a_worker_thread_match(bare):
         np.testing.assert_array_equal(here, views)
 
 
+def test_a_renderer_made_in_one_thread_renders_in_another_while_the_first_lives(egl, road):
+    # EGL leaves a new context current in the thread that made it; another thread could then not make
+    # it current (EGL_BAD_ACCESS, ignored by glcontext) and failed with "cannot create renderbuffer"
+    # (the dataset builder's two workers first asking for a source's renderer at once).
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    src = SynthSource(road, n_panos=2, seed=0, weather=("clear",), frontage=False, furniture=False, traffic_density=0.0)
+    made, done = threading.Event(), threading.Event()
+
+    def make_and_wait():
+        src.renderer  # noqa: B018  (created, and its context made current, in this thread)
+        made.set()
+        done.wait(60)
+
+    keeper = threading.Thread(target=make_and_wait)
+    keeper.start()
+    try:
+        assert made.wait(60)
+        with ThreadPoolExecutor(1) as pool:
+            views = pool.submit(src.render_views, 0, [0.0], size=(32, 32)).result()
+        assert views.shape == (1, 32, 32, 3) and views.std() > 0
+        assert src.render_views(0, [0.0], size=(32, 32)).shape == (1, 32, 32, 3)  # and in this thread
+    finally:
+        done.set()
+        keeper.join()
+        src.close()
+
+
+def test_one_renderer_per_source_whichever_threads_ask_first(egl, road):
+    from concurrent.futures import ThreadPoolExecutor
+
+    src = SynthSource(road, n_panos=2, seed=0, weather=("clear",), frontage=False, furniture=False, traffic_density=0.0)
+    try:
+        with ThreadPoolExecutor(4) as pool:
+            renderers = list(pool.map(lambda _: src.renderer, range(4)))
+        assert all(r is renderers[0] for r in renderers)
+    finally:
+        src.close()
+
+
 def _yellow_px(img: np.ndarray) -> int:
     """Pixels of yellow paint (red and green well above blue) in a view's lower half."""
     c = img[img.shape[0] // 2 + 4 :].astype(np.int64)

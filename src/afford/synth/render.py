@@ -152,8 +152,12 @@ class Renderer:
         self.ctx = ctx or create_context()
         self._lock = threading.Lock()
         self._fbos: dict[tuple[int, int, bool], object] = {}
-        self._build_programs()
-        self._upload()
+        # EGL makes a new context current in the creating thread, where it would stay: another thread
+        # could then not make it current (EGL_BAD_ACCESS, which glcontext ignores) and its GL calls fail.
+        # The block's exit leaves it current nowhere.
+        with self._lock, self.ctx:
+            self._build_programs()
+            self._upload()
 
     # ------------------------------------------------------------------ setup
     def _build_programs(self) -> None:
@@ -341,9 +345,10 @@ class Renderer:
     def close(self) -> None:
         """Release the GL context and everything in it."""
         with self._lock:
-            for fbo in self._fbos.values():
-                fbo.release()
-            self._fbos.clear()
+            with self.ctx:  # the framebuffers are deleted in this context, not whichever is current here
+                for fbo in self._fbos.values():
+                    fbo.release()
+                self._fbos.clear()
             self.ctx.release()
 
 

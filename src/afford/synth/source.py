@@ -17,6 +17,7 @@ import functools
 import hashlib
 import importlib.util
 import json
+import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -91,6 +92,7 @@ class SynthSource:
         self._key = _source_key(self.network, config)
         self._scene = None
         self._renderer = None
+        self._lazy = threading.RLock()  # the builder's worker threads may ask for the scene/renderer at once
 
     # ------------------------------------------------------------------ PanoramaSource
     def __len__(self) -> int:
@@ -124,19 +126,21 @@ class SynthSource:
     @property
     def scene(self):
         """The static scene (built on first use)."""
-        if self._scene is None:
-            from afford.synth.scene import build_scene
+        with self._lazy:
+            if self._scene is None:
+                from afford.synth.scene import build_scene
 
-            self._scene = build_scene(self.network, self.layout, self.config)
+                self._scene = build_scene(self.network, self.layout, self.config)
         return self._scene
 
     @property
     def renderer(self):
         """The GL renderer (created on first use; raises ``RendererUnavailableError`` without EGL)."""
-        if self._renderer is None:
-            from afford.synth.render import Renderer
+        with self._lazy:  # one renderer (one GL context) per source, whichever thread asks first
+            if self._renderer is None:
+                from afford.synth.render import Renderer
 
-            self._renderer = Renderer(self.scene, self.config)
+                self._renderer = Renderer(self.scene, self.config)
         return self._renderer
 
     def render_panorama(self, pano: Panorama | int) -> np.ndarray:
