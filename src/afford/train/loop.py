@@ -219,7 +219,8 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         pos = _Progress(int(ckpt["epoch"]), int(ckpt["batch_in_epoch"]), int(ckpt["step"]), float(ckpt["best_val"]),
-                        list(ckpt["history"]), dict(ckpt["epoch_sums"]))  # fmt: skip
+                        # the epoch's train-loss sums are rank 0's own (under DDP the others restart theirs):
+                        list(ckpt["history"]), dict(ckpt["epoch_sums"]) if dist.rank == 0 else {})  # fmt: skip
     model.to(device, memory_format=torch.channels_last)  # the layout cuDNN and oneDNN convolve fastest
     optimizer = _make_optimizer(model, config)
     if ckpt is not None:
@@ -260,6 +261,7 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                         x = augment(x)
                     with _autocast(device, bf16):
                         losses = model.loss(net(x), targets, known, label_smoothing=config.label_smoothing)
+                    _accumulate(pos.sums, losses, known)  # this process's own means, weighed by its known labels
                     if dist.world > 1:
                         losses = _global_batch_means(losses, known, dist)
                     total = sum(losses.values())
@@ -267,7 +269,6 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                     total.backward()
                     optimizer.step()
                     pos.step, pos.batch = pos.step + 1, b + 1
-                    _accumulate(pos.sums, losses)
                     bar.update(bar_task, completed=pos.batch)
                     if pos.step % 10 == 0:  # reading the loss waits for the device: not every step
                         value = float(total.detach())
@@ -297,7 +298,7 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                 val = _validate(model, cache.array, labels, val_rows, config, dist, device, cuda)
                 if not math.isfinite(val["total"]):
                     raise diverged(f"the validation loss is {val['total']}")
-                rows_out = _metric_rows(epoch_label, pos.step, pos.sums, val, config.tasks)
+                rows_out = _metric_rows(epoch_label, pos.step, _all_reduced(pos.sums, config.tasks, dist), val, config.tasks)
                 _log_tensorboard(writer, rows_out, pos.step)
                 # Only finished epochs enter last.pt's history (metrics.csv shows a stop's validation until
                 # its epoch finishes). A Ctrl-C stop, made to be resumed, is best.pt only while no epoch has
@@ -598,17 +599,31 @@ def _share_rank0_bn_stats(model: nn.Module, dist) -> None:
             torch.distributed.broadcast(buf, 0)
 
 
-def _accumulate(sums: dict, losses: dict[str, torch.Tensor]) -> None:
-    """Add one batch's losses to the epoch's running sums (kept on the device: no sync per step)."""
-    sums["batches"] = sums.get("batches", 0.0) + 1.0
+def _accumulate(sums: dict, losses: dict[str, torch.Tensor], known: dict[str, torch.Tensor]) -> None:
+    """Add one batch's per-task mean losses, times their known-label counts, to the epoch's running sums.
+
+    Kept on the device (no sync per step). The epoch's train loss of a task is then the mean over every
+    known label it saw, as the validation loss is: a short last batch, or a batch with no known
+    distance, does not count as much as a full one.
+    """
     for t, v in losses.items():
-        sums[t] = sums.get(t, 0.0) + v.detach().double()
+        n = known[t].sum().double()
+        sums[t] = sums.get(t, 0.0) + v.detach().double() * n
+        sums[f"n_{t}"] = sums.get(f"n_{t}", 0.0) + n
+
+
+def _all_reduced(sums: dict, tasks, dist) -> dict[str, float]:
+    """The epoch's sums over every process (one collective per validation, on every process)."""
+    keys = [k for t in tasks for k in (t, f"n_{t}")]
+    values = torch.tensor([float(sums.get(k, 0.0)) for k in keys], dtype=torch.float64, device=dist.device)
+    if dist.world > 1:
+        torch.distributed.all_reduce(values)
+    return dict(zip(keys, values.tolist(), strict=True))
 
 
 def _metric_rows(epoch: int, step: int, sums: dict[str, float], val: dict[str, float], tasks) -> list[dict]:
-    """The train row (mean batch loss over the epoch so far) and the val row."""
-    n = max(float(sums.get("batches", 0.0)), 1.0)
-    train_row = {t: float(sums.get(t, 0.0)) / n for t in tasks}
+    """The train row (per task: mean loss over the epoch's known labels so far) and the val row."""
+    train_row = {t: sums.get(t, 0.0) / sums[f"n_{t}"] if sums.get(f"n_{t}", 0.0) > 0 else 0.0 for t in tasks}
     train_row["total"] = sum(train_row.values())
     return [
         {"epoch": epoch, "step": step, "split": "train", **train_row},
