@@ -19,6 +19,7 @@ from afford.evaluate.kitti import (
     read_kitti_drive,
     write_study,
 )
+from afford.geo import wrap_deg
 
 KITTI_DRIVE = ("kitti-raw-2011_09_26_drive_0001", "2011_09_26", "2011_09_26_drive_0001_sync")
 
@@ -113,7 +114,7 @@ def test_study_scores_a_prediction_that_turns_with_the_car(tmp_path):
     truth = drive.bearing_change_deg(drive.frame_time_s)
     assert truth[-1] == pytest.approx(4.0 * (drive.frame_time_s[-1] - drive.frame_time_s[0]), rel=1e-6)
     # Heading angles near the wrap: 178 + change crosses +180 and must still read as the same change.
-    frames, summary = kitti_heading_study(FakeRun(wrap(178.0 + truth)), drive)
+    frames, summary = kitti_heading_study(FakeRun(wrap_deg(178.0 + truth, decimals=None)), drive)
     assert summary["car_turn_deg"] == pytest.approx(7.6, abs=0.01)
     assert summary["gyro_vs_yaw_max_diff_deg"] < 1e-6
     tr = summary["tracking"]
@@ -132,9 +133,6 @@ def test_study_scores_a_prediction_that_turns_with_the_car(tmp_path):
     assert (out / "heading.png").stat().st_size > 0 and "Pearson r" in (out / "study.md").read_text()
     assert len((out / "frames.csv").read_text().splitlines()) == 21
 
-
-def wrap(a):
-    return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
 def test_study_says_why_it_does_not_score_a_drive_that_barely_turns(tmp_path):
@@ -183,3 +181,6 @@ def test_cli_kitti_heading_end_to_end_with_a_trained_run(tmp_path, capsys):
     assert "tracking: r" in capsys.readouterr().err
     assert main(["kitti-heading", str(run), str(tmp_path / "missing"), "--out", str(out)]) == 2
     assert "no such KITTI drive folder" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    assert main(["kitti-heading", str(run), str(drive), "--out", str(tmp_path / "afile")]) == 2
+    assert "--out names a file, not a folder" in capsys.readouterr().err

@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         from afford._errors import DataNotFoundError
         from afford.evaluate.kitti import (
             KittiHeadingConfig,
+            check_out_dir,
             kitti_heading_study,
             read_kitti_drive,
             write_study,
@@ -33,8 +34,7 @@ def register(app: typer.Typer) -> None:
 
         config = KittiHeadingConfig(camera=camera, view_size_px=view_size_px, hfov_deg=hfov_deg,
                                     min_turn_deg=min_turn_deg, which=which)
-        if out.exists() and not out.is_dir():
-            raise DataNotFoundError("--out names a file, not a folder", path=out)
+        check_out_dir(out)
         if not run.is_dir():
             raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run)
         kitti = read_kitti_drive(drive, camera=camera)  # bad drive input fails before the model loads

@@ -41,7 +41,7 @@ OXTS_COLUMNS = (
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _STAMP = re.compile(r"\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2}(\.\d{1,9})?$")
 
-__all__ = ["KittiDrive", "KittiHeadingConfig", "kitti_heading_study", "kitti_to_view", "read_kitti_drive", "write_study"]
+__all__ = ["KittiDrive", "KittiHeadingConfig", "check_out_dir", "kitti_heading_study", "kitti_to_view", "read_kitti_drive", "write_study"]
 
 
 @dataclass(frozen=True)
@@ -367,11 +367,17 @@ def kitti_heading_study(run: Any, drive: KittiDrive, *, config: KittiHeadingConf
     return frames, summary
 
 
-def write_study(frames: pd.DataFrame, summary: dict[str, Any], out: str | Path) -> Path:
-    """Write ``frames.csv``, ``study.json``, ``study.md`` and ``heading.png`` to ``out`` (each atomically)."""
+def check_out_dir(out: str | Path) -> Path:
+    """``out`` as a Path, or :class:`InputError` when it names a file (checked before any work, too)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError("--out names a file, not a folder", path=out)
+    return out
+
+
+def write_study(frames: pd.DataFrame, summary: dict[str, Any], out: str | Path) -> Path:
+    """Write ``frames.csv``, ``study.json``, ``study.md`` and ``heading.png`` to ``out`` (each atomically)."""
+    out = check_out_dir(out)
     out.mkdir(parents=True, exist_ok=True)
     with atomic_open(out / "frames.csv") as f:
         frames.to_csv(f, index=False, float_format="%.4f")
