@@ -15,7 +15,13 @@ from afford._errors import InputError
 from afford.cli import main
 from afford.dataset.builder import BuildConfig, build_dataset, open_source, yaw_offsets
 from afford.dataset.show import write_contact_sheet
-from afford.dataset.split import SplitConfig, assign_splits, split_dataset
+from afford.dataset.split import (
+    SplitConfig,
+    assign_splits,
+    assign_splits_like,
+    split_dataset,
+    split_dataset_like,
+)
 from afford.imagery.local import LocalFolderSource
 from afford.osm import RoadNetwork
 from osm_fixtures import OsmBuilder, latlon
@@ -367,3 +373,53 @@ def test_split_reports_osm_ways_on_two_sides(world, tmp_path):
     assert set(on_way_1["split"]) == {"train", "val", "test"}  # the one street runs through every side
     assert counts["shared_ways"]["train/test"] == {"ways": 1, "views": int((on_way_1["split"] == "test").sum())}
     assert json.loads((tmp_path / "ds" / "split.json").read_text())["counts"]["shared_ways"] == counts["shared_ways"]
+
+
+def test_split_like_follows_the_reference_partition_with_a_buffer():
+    # A real dataset: 40 panoramas 10 m apart west to east, split by longitude (train west, test east).
+    ref_lat, ref_lon = np.array([latlon(10.0 * i, 0.0) for i in range(40)]).T
+    ref = assign_splits(ref_lat, ref_lon, SplitConfig(test_fraction=0.25, val_fraction=0.25, buffer_m=15))
+    # Renders of the same map: 300 poses over a wider area, some far north of every real panorama.
+    rng = np.random.default_rng(0)
+    north_m, east_m = rng.uniform(-50, 400, 300), rng.uniform(-100, 500, 300)
+    lat, lon = np.array([latlon(e, n) for e, n in zip(east_m, north_m, strict=True)]).T
+    sides = assign_splits_like(lat, lon, ref_lat, ref_lon, ref, buffer_m=30)
+    from afford.geo import LocalFrame
+
+    frame = LocalFrame.around(np.r_[lat, ref_lat], np.r_[lon, ref_lon])
+    x, y = frame.to_xy(lat, lon)
+    rx, ry = frame.to_xy(ref_lat, ref_lon)
+    d_ref = np.hypot(x[:, None] - rx[None], y[:, None] - ry[None])
+    kept = sides != "buffer"
+    assert (sides[kept] == ref[d_ref.argmin(axis=1)][kept]).all()  # the nearest reference's side
+    prio = {"train": 0, "val": 1, "test": 2}
+    for s, higher in (("train", ("val", "test")), ("val", ("test",))):
+        near = d_ref[sides == s][:, np.isin(ref, higher)]
+        assert near.size == 0 or near.min() >= 30, s  # nothing trains (validates) beside the test area
+    d_new = np.hypot(x[:, None] - x[None], y[:, None] - y[None])
+    rank = np.array([prio.get(v, -1) for v in sides])
+    clash = (d_new < 30) & (rank[:, None] >= 0) & (rank[None] >= 0) & (rank[:, None] != rank[None])
+    assert not clash.any()
+    assert {"train", "val", "test", "buffer"} <= set(sides)
+    assert (sides[east_m < -50] == "train").all() and (sides[(east_m > 420) & (north_m < 100)] == "test").all()
+    with pytest.raises(InputError, match="no panorama is nearest to a reference train panorama"):
+        assign_splits_like(lat[east_m > 420], lon[east_m > 420], ref_lat, ref_lon, ref, buffer_m=30)
+
+
+def test_cli_split_like(world, tmp_path, capsys):
+    net, folder, osm = world
+    build_dataset(LocalFolderSource(folder), net, tmp_path / "real", BuildConfig(yaw_offsets_deg=(0.0,)))
+    build_dataset(LocalFolderSource(folder), net, tmp_path / "other", BuildConfig(yaw_offsets_deg=(0.0, 90.0)))
+    with pytest.raises(InputError, match="missing column\\(s\\) split; run `afford split` on it first"):
+        split_dataset_like(tmp_path / "other", tmp_path / "real")
+    assert main(["split", str(tmp_path / "real"), "--by", "latitude", "--test-fraction", "0.3",
+                 "--val-fraction", "0.2", "--buffer-m", "5"]) == 0
+    assert main(["split", str(tmp_path / "other"), "--like", str(tmp_path / "real"), "--buffer-m", "5"]) == 0
+    assert "split like" in capsys.readouterr().out
+    real = pd.read_parquet(tmp_path / "real" / "views.parquet").groupby("pano_id")["split"].first()
+    other = pd.read_parquet(tmp_path / "other" / "views.parquet").groupby("pano_id")["split"].first()
+    assert other.equals(real)  # the same panoramas: the same sides
+    meta = json.loads((tmp_path / "other" / "split.json").read_text())["config"]
+    assert meta["by"] == "like" and meta["reference_config"]["by"] == "latitude"
+    assert main(["split", str(tmp_path / "other"), "--like", str(tmp_path / "nope")]) == 2
+    assert "no views.parquet here" in capsys.readouterr().err

@@ -83,16 +83,23 @@ def register(app: typer.Typer) -> None:
         block_m: float = typer.Option(250.0, "--block-m", help="Block size for --by block."),
         reverse: bool = typer.Option(False, "--reverse", help="Take the test area from the west (south) end."),
         seed: int = typer.Option(0, "--seed", help="Seed for --by block and random."),
+        like: Path | None = typer.Option(None, "--like", help="Take each panorama's side from the nearest panorama of this "
+                                         "split dataset (e.g. renders of a real dataset's map); --by and the fractions are then unused."),
     ) -> None:
         """Assign train/val/test geographically (whole panoramas, with a buffer between sides)."""
         from rich.console import Console
         from rich.table import Table
 
-        from afford.dataset.split import SplitConfig, split_dataset
+        from afford.dataset.split import SplitConfig, split_dataset, split_dataset_like
 
-        counts = split_dataset(dataset, SplitConfig(by=by, test_fraction=test_fraction, val_fraction=val_fraction,
-                                                    buffer_m=buffer_m, block_m=block_m, reverse=reverse, seed=seed))
-        table = Table(title=f"{dataset}: split by {by}, buffer {buffer_m:g} m")
+        if like is not None:
+            counts = split_dataset_like(dataset, like, buffer_m=buffer_m)
+            title = f"{dataset}: split like {like}, buffer {buffer_m:g} m"
+        else:
+            counts = split_dataset(dataset, SplitConfig(by=by, test_fraction=test_fraction, val_fraction=val_fraction,
+                                                        buffer_m=buffer_m, block_m=block_m, reverse=reverse, seed=seed))
+            title = f"{dataset}: split by {by}, buffer {buffer_m:g} m"
+        table = Table(title=title)
         table.add_column("side")
         table.add_column("panoramas", justify="right")
         table.add_column("views", justify="right")

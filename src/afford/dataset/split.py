@@ -5,6 +5,7 @@ buffer is enforced: whenever two panoramas closer than ``buffer_m`` landed on
 different sides, the one on the lower-priority side (train < val < test) is
 dropped (``split = "buffer"``) so the test area keeps its size. Random splits
 exist only as the explicitly named ``by="random"``, and still keep panoramas whole.
+:func:`split_dataset_like` gives a second dataset of the same map (renders) the same partition.
 """
 
 from __future__ import annotations
@@ -141,15 +142,48 @@ def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_va
 
 
 def _apply_buffer(split: np.ndarray, x: np.ndarray, y: np.ndarray, buffer_m: float) -> np.ndarray:
+    """``split`` with the lower-priority panorama of every pair closer than ``buffer_m`` on two sides
+    set to ``"buffer"``; panoramas already in the buffer take part in no pair."""
     if buffer_m <= 0:
         return split
     out = split.copy()
     tree = shapely.STRtree(shapely.points(np.column_stack([x, y])))
     a, b = tree.query(shapely.points(np.column_stack([x, y])), predicate="dwithin", distance=buffer_m)
-    cross = (a < b) & (split[a] != split[b])
-    prio = np.vectorize(_PRIORITY.get)(split) if len(split) else np.zeros(0)
+    prio = np.array([_PRIORITY.get(s, -1) for s in split], dtype=np.int64)
+    cross = (a < b) & (split[a] != split[b]) & (prio[a] >= 0) & (prio[b] >= 0)
     lower = np.where(prio[a[cross]] < prio[b[cross]], a[cross], b[cross])
     out[np.unique(lower)] = "buffer"
+    return out
+
+
+def assign_splits_like(lat: np.ndarray, lon: np.ndarray, ref_lat: np.ndarray, ref_lon: np.ndarray,
+                       ref_split: np.ndarray, buffer_m: float = 30.0) -> np.ndarray:  # fmt: skip
+    """Sides for panoramas at ``lat``, ``lon`` that follow another dataset's geographic split.
+
+    Each panorama takes the side of its nearest reference panorama (``ref_split``: ``train``, ``val``,
+    ``test`` or ``buffer``), so the two datasets share one partition of the map. Then the buffer rule
+    runs over both sets together: a panorama closer than ``buffer_m`` to a reference or another
+    panorama of a higher-priority side (train < val < test) goes to the buffer. Use it to pre-train on
+    rendered views of the training area only: renders of the streets a real test split covers would
+    teach the model those streets' labels.
+    """
+    lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+    ref_lat, ref_lon = np.asarray(ref_lat, np.float64), np.asarray(ref_lon, np.float64)
+    ref_split = np.asarray(ref_split, dtype=object)
+    if len(lat) == 0:
+        return np.array([], dtype=object)
+    if len(ref_lat) == 0:
+        raise InputError("the reference dataset has no panoramas to take sides from")
+    frame = LocalFrame.around(np.concatenate([lat, ref_lat]), np.concatenate([lon, ref_lon]))
+    x, y = frame.to_xy(lat, lon)
+    rx, ry = frame.to_xy(ref_lat, ref_lon)
+    tree = shapely.STRtree(shapely.points(np.column_stack([rx, ry])))
+    _, nearest = tree.query_nearest(shapely.points(np.column_stack([x, y])), all_matches=False)
+    sides = ref_split[nearest]
+    both = _apply_buffer(np.concatenate([sides, ref_split]), np.concatenate([x, rx]), np.concatenate([y, ry]), buffer_m)
+    out = both[: len(lat)]
+    if not (out == "train").any():
+        raise InputError(f"no panorama is nearest to a reference train panorama (beyond {buffer_m:g} m of the other sides)")
     return out
 
 
@@ -170,6 +204,41 @@ def _shared_ways(views: pd.DataFrame) -> dict[str, dict[str, int]]:
     return out
 
 
+def _read_panoramas(root: Path, *, need_split: bool = False) -> tuple[Path, pd.DataFrame, pd.DataFrame]:
+    """``(views.parquet path, views, one row per panorama with lat, lon[, split])``, or one clear error."""
+    path = root / "views.parquet"
+    if not path.is_file():
+        raise DataNotFoundError("no views.parquet here: not a dataset folder (afford build-dataset writes one)", path=root)
+    views = pd.read_parquet(path)
+    missing = [c for c in ("pano_id", "lat", "lon", *(("split",) if need_split else ())) if c not in views.columns]
+    if missing:
+        hint = "; run `afford split` on it first" if missing == ["split"] else ""
+        raise InputError(f"missing column(s) {', '.join(missing)}{hint}", path=path)
+    no_id = views["pano_id"].isna()
+    if no_id.any():
+        raise InputError(f"{int(no_id.sum())} row(s) have no pano_id (first: row {int(np.flatnonzero(no_id)[0])})", path=path)
+    panos = views.groupby("pano_id", sort=True)[["lat", "lon", *(("split",) if need_split else ())]].first()
+    bad = ~(np.isfinite(panos["lat"].to_numpy(np.float64, na_value=np.nan))
+            & np.isfinite(panos["lon"].to_numpy(np.float64, na_value=np.nan)))
+    if bad.any():
+        raise InputError(f"{int(bad.sum())} panorama(s) have no finite lat/lon (first: {panos.index[bad][0]})", path=path)
+    return path, views, panos
+
+
+def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, config: dict) -> dict[str, dict]:
+    views["split"] = views["pano_id"].map(sides).astype("string")
+    table = pa.Table.from_pandas(views, preserve_index=False)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+    counts = {
+        "panoramas": {k: int(v) for k, v in sides.value_counts().sort_index().items()},
+        "views": {k: int(v) for k, v in views["split"].value_counts().sort_index().items()},
+        "shared_ways": _shared_ways(views),
+    }
+    write_json_atomic(root / "split.json", {"config": config, "counts": counts})
+    return json.loads(json.dumps(counts))
+
+
 def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) -> dict[str, dict]:
     """Write a ``split`` column into ``DIR/views.parquet`` (atomically) and ``DIR/split.json``.
 
@@ -182,30 +251,34 @@ def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) 
         A side with a non-zero fraction gets no panorama (too few panoramas, or a buffer wider than it).
     """
     root = Path(dataset_dir)
-    path = root / "views.parquet"
-    if not path.is_file():
-        raise DataNotFoundError("no views.parquet here: not a dataset folder (afford build-dataset writes one)", path=root)
-    views = pd.read_parquet(path)
-    missing = [c for c in ("pano_id", "lat", "lon") if c not in views.columns]
-    if missing:
-        raise InputError(f"missing column(s) {', '.join(missing)}", path=path)
-    no_id = views["pano_id"].isna()
-    if no_id.any():
-        raise InputError(f"{int(no_id.sum())} row(s) have no pano_id (first: row {int(np.flatnonzero(no_id)[0])})", path=path)
-    panos = views.groupby("pano_id", sort=True)[["lat", "lon"]].first()
-    bad = ~(np.isfinite(panos["lat"].to_numpy(np.float64, na_value=np.nan))
-            & np.isfinite(panos["lon"].to_numpy(np.float64, na_value=np.nan)))
-    if bad.any():
-        raise InputError(f"{int(bad.sum())} panorama(s) have no finite lat/lon (first: {panos.index[bad][0]})", path=path)
+    path, views, panos = _read_panoramas(root)
     sides = pd.Series(assign_splits(panos["lat"].to_numpy(), panos["lon"].to_numpy(), config), index=panos.index)
-    views["split"] = views["pano_id"].map(sides).astype("string")
-    table = pa.Table.from_pandas(views, preserve_index=False)
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
-    counts = {
-        "panoramas": {k: int(v) for k, v in sides.value_counts().sort_index().items()},
-        "views": {k: int(v) for k, v in views["split"].value_counts().sort_index().items()},
-        "shared_ways": _shared_ways(views),
-    }
-    write_json_atomic(root / "split.json", {"config": asdict(config), "counts": counts})
-    return json.loads(json.dumps(counts))
+    return _write_split(root, path, views, sides, asdict(config))
+
+
+def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffer_m: float = 30.0) -> dict[str, dict]:
+    """Split ``DIR`` as the already split dataset ``reference_dir`` is (:func:`assign_splits_like`).
+
+    Writes and returns what :func:`split_dataset` does; ``split.json`` names the reference and
+    copies its split config.
+
+    Raises
+    ------
+    InputError
+        The reference has no ``split`` column, or no panorama of ``DIR`` ends up on the train side.
+    """
+    root, ref_root = Path(dataset_dir), Path(reference_dir)
+    if buffer_m < 0:
+        raise InputError(f"buffer_m must be >= 0, got {buffer_m:g}")
+    _, _, ref = _read_panoramas(ref_root, need_split=True)
+    path, views, panos = _read_panoramas(root)
+    ref_sides = ref["split"].astype(object).to_numpy()
+    unknown = sorted({str(s) for s in ref_sides} - {"train", "val", "test", "buffer"})
+    if unknown:
+        raise InputError(f"split values {unknown} are not train, val, test or buffer", path=ref_root / "views.parquet")
+    sides = pd.Series(assign_splits_like(panos["lat"].to_numpy(), panos["lon"].to_numpy(), ref["lat"].to_numpy(),
+                                         ref["lon"].to_numpy(), ref_sides, buffer_m), index=panos.index)  # fmt: skip
+    ref_json = ref_root / "split.json"
+    ref_config = json.loads(ref_json.read_text())["config"] if ref_json.is_file() else None
+    config = {"by": "like", "like": str(ref_root.resolve()), "buffer_m": buffer_m, "reference_config": ref_config}
+    return _write_split(root, path, views, sides, config)
