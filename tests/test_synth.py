@@ -338,3 +338,26 @@ def test_parked_cars_face_the_legal_direction():
     oneway = np.array([0, 1, -1])
     np.testing.assert_array_equal(parked_heading_deg(bearing, 1.0, oneway), [10.0, 10.0, 190.0])
     np.testing.assert_array_equal(parked_heading_deg(bearing, -1.0, oneway), [190.0, 10.0, 190.0])
+
+
+def test_kerbs_only_at_the_kerb_not_across_the_road_at_tile_edges(maps):
+    """Road and sidewalk are cut per tile; the cut lines are no kerb (a white 15 cm step across the road every tile)."""
+    from afford.synth.scene import DETAIL_LAYER, KERB_M
+
+    net = maps["straight"]  # due north, 400 m: crosses several 60 m tile edges
+    cfg = replace(SynthConfig(seed=0), tile_size_m=60.0, furniture=False, frontage=False)
+    lay = road_layout(net, cfg)
+    scene = build_scene(net, lay, cfg)
+    rows = scene.lit_ranges[scene.lit_ranges[:, 3] == DETAIL_LAYER]  # without furniture: the kerbs alone
+    idx = np.concatenate([scene.lit_index[first : first + count] for _, first, count, _ in rows])
+    tris = scene.lit["pos"][idx].reshape(-1, 3, 3)
+    assert len(tris) and (np.isclose(tris[..., 2], 0.0) | np.isclose(tris[..., 2], KERB_M)).all()
+    centre = shapely.LineString(net.edge_polyline(0))
+    mid = shapely.points(tris[..., :2].mean(axis=1))
+    s = shapely.line_locate_point(centre, mid)
+    mid = mid[(s > 10.0) & (s < centre.length - 10.0)]  # the rounded dead ends have kerbs across the road
+    d = shapely.distance(mid, centre)
+    assert len(d) > 20
+    # every kerb face stands at the kerb line (+- the 0.15 m simplification), on the left or the right
+    kerb = np.where(d < (lay.outer_l[0] + lay.outer_r[0]) / 2, lay.outer_l[0], lay.outer_r[0])
+    assert np.abs(d - kerb).max() < 0.3, f"kerb faces {np.abs(d - kerb).max():.2f} m off the kerb line"

@@ -36,7 +36,8 @@ def wrap_deg(angle_deg: ArrayLike, *, decimals: int | None = 2) -> FloatArray:
     """
     a = np.asarray(angle_deg, dtype=np.float64)
     if decimals is None:
-        return 180.0 - np.mod(180.0 - a, 360.0)
+        w = 180.0 - np.mod(180.0 - a, 360.0)
+        return w + 360.0 * (w <= -180.0)  # the mod rounds up to 360 for a a hair above 180
     # Round, wrap, and round again to drop the float noise of the wrap (-133.39999999999998).
     return np.round(180.0 - np.mod(180.0 - np.round(a, decimals), 360.0), decimals)
 
@@ -52,15 +53,21 @@ def axis_between_deg(a_deg: ArrayLike, b_deg: ArrayLike) -> FloatArray:
     return np.minimum(d, 180.0 - d)
 
 
+def _mod360(a: FloatArray) -> FloatArray:
+    """``a`` modulo 360 in [0, 360): ``np.mod`` rounds a tiny negative angle up to 360.0."""
+    m = np.mod(a, 360.0)
+    return m - 360.0 * (m >= 360.0)
+
+
 def grid_bearing_deg(dx: ArrayLike, dy: ArrayLike) -> FloatArray:
     """Bearing of the grid vector ``(dx east, dy north)`` in [0, 360), clockwise from grid north."""
-    return np.mod(np.degrees(np.arctan2(dx, dy)), 360.0)
+    return _mod360(np.degrees(np.arctan2(dx, dy)))
 
 
 def geodesic_bearing_deg(lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2: ArrayLike) -> FloatArray:
     """True-north bearing in [0, 360) of the geodesic from point 1 towards point 2 (WGS84)."""
     az, _, _ = _GEOD.inv(lon1, lat1, lon2, lat2)
-    return np.mod(np.asarray(az, dtype=np.float64), 360.0)
+    return _mod360(np.asarray(az, dtype=np.float64))
 
 
 def geodesic_distance_m(lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2: ArrayLike) -> FloatArray:
@@ -105,12 +112,21 @@ class LocalFrame:
 
     @classmethod
     def around(cls, lat_deg: ArrayLike, lon_deg: ArrayLike) -> LocalFrame:
-        """A frame centred on the middle of the bounding box of the given points."""
+        """A frame centred on the middle of the bounding box of the given points.
+
+        The box is the narrower one in longitude: points on both sides of the antimeridian
+        (179.9 E and 179.9 W) are centred on 180, not on 0 (half the globe away, where the
+        projection would mirror them).
+        """
         lat = np.asarray(lat_deg, dtype=np.float64)
         lon = np.asarray(lon_deg, dtype=np.float64)
         if lat.size == 0:
             raise ValueError("cannot centre a frame on no points")
-        return cls(float((lat.min() + lat.max()) / 2), float((lon.min() + lon.max()) / 2))
+        lon0 = (lon.min() + lon.max()) / 2
+        east = np.mod(lon, 360.0)  # the same longitudes in [0, 360)
+        if east.max() - east.min() < lon.max() - lon.min():
+            lon0 = float(wrap_deg((east.min() + east.max()) / 2, decimals=None))
+        return cls(float((lat.min() + lat.max()) / 2), float(lon0))
 
     def to_xy(self, lat_deg: ArrayLike, lon_deg: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Project WGS84 degrees to frame metres; returns ``(x, y)``."""

@@ -294,15 +294,17 @@ def _tile_ground(box, road_tree, road_area, walk_tree, walk_area):
     empty = np.zeros(0, LIT_DTYPE)
     if not len(near_walk) and not len(near_road):
         return None, _flat(_triangulate(box), KERB_M, (110, 130, 80), _mesh.GROUND), empty
-    road_u = shapely.Polygon()
+    road_all = shapely.Polygon()
     if len(near_road):
-        road_u = shapely.intersection(shapely.simplify(shapely.union_all(road_area[near_road]), _SIMPLIFY_M), box)
+        road_all = shapely.simplify(shapely.union_all(road_area[near_road]), _SIMPLIFY_M)
+    road_u = shapely.intersection(road_all, box)
     walk_u = shapely.simplify(shapely.union_all(walk_area[near_walk]), _SIMPLIFY_M) if len(near_walk) else shapely.Polygon()
     sidewalk = shapely.intersection(shapely.difference(walk_u, road_u), box)
     ground = shapely.difference(box, shapely.union(walk_u, road_u))
     surfaces = np.concatenate([_flat(_triangulate(sidewalk), KERB_M, (168, 166, 160), _mesh.SIDEWALK),
                                _flat(_triangulate(ground), KERB_M, (110, 130, 80), _mesh.GROUND)])  # fmt: skip
-    kerbs = _kerbs(shapely.intersection(shapely.boundary(road_u), box))
+    # the kerb is the boundary of the whole road, clipped: road_u's own boundary also runs along the tile's cut lines
+    kerbs = _kerbs(shapely.intersection(shapely.boundary(road_all), box))
     base = None
     tri = _triangulate(road_u)
     if len(tri):
