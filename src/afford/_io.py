@@ -15,17 +15,31 @@ from pathlib import Path
 from typing import IO, Any
 
 
+def _file_mode() -> int:
+    """What ``open()`` would give a new file under the process's umask (``mkstemp`` gives 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+_FILE_MODE = _file_mode()  # read once, at import: os.umask has no read-only form and is process-wide
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
 
     The temporary file lives in the same folder (so the rename is atomic on
-    POSIX) and is removed if the block raises.
+    POSIX) and is removed if the block raises. The file gets the mode ``open()``
+    would give it under the umask (not ``mkstemp``'s 0600), unless the block
+    replaces it with a file of its own.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    try:
+        os.fchmod(fd, _FILE_MODE)  # an output is as readable as any file the user creates, not 0600
+    finally:
+        os.close(fd)
     tmp_path = Path(tmp)
     try:
         yield tmp_path

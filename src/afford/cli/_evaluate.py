@@ -65,20 +65,25 @@ def register(app: typer.Typer) -> None:
         which: str = typer.Option("best", "--which", help="Checkpoint: best or last."),
         batch_size: int = typer.Option(64, "--batch-size", help="Inference batch size."),
     ) -> None:
-        """Print one JSON object per image: its path and every task's prediction in label units."""
+        """Print one JSON object per image, in order: its path and every task's prediction in label units.
+
+        Keys: path, the run's tasks (heading_angle degrees in (-180, 180], distance_to_intersection metres,
+        num_lanes 1..3, binary tasks P(class 1)) and num_lanes_proba [P(1), P(2), P(3+)] with num_lanes.
+        """
         import json
 
-        from afford._errors import DataNotFoundError
-        from afford.evaluate.predict import predict_images, read_image_chw
+        from afford._errors import DataNotFoundError, InputError
+        from afford.evaluate.predict import check_images, iter_predictions
         from afford.train import load_run
 
         if not run.is_dir():
             raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run)
-        for p in images:  # fail on a bad image before loading the model
-            read_image_chw(p)
+        if batch_size < 1:
+            raise InputError(f"--batch-size must be >= 1, got {batch_size}")
+        check_images(images)  # fail on a bad image before loading the model
         loaded = load_run(run, which=which)
-        for row in predict_images(loaded, images, batch_size=batch_size):
-            typer.echo(json.dumps(row))
+        for row in iter_predictions(loaded, images, batch_size=batch_size):  # bounded memory, rows as they come
+            typer.echo(json.dumps(row, allow_nan=False))
 
     @app.command()
     def export(
@@ -92,11 +97,12 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from afford._errors import DataNotFoundError
-        from afford.evaluate.export import export_onnx
+        from afford.evaluate.export import check_export_args, export_onnx
         from afford.train import load_run
 
         if not run.is_dir():
             raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run)
+        check_export_args(onnx, opset=opset, tolerance=tolerance)  # before the (slow) load and export
         check = export_onnx(load_run(run, which=which), onnx, opset=opset, tolerance=tolerance)
         Console(stderr=True).print(
             f"wrote {onnx}: input {check['input']}, outputs {', '.join(check['outputs'])}; onnxruntime vs PyTorch "

@@ -176,8 +176,20 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
 
 
 def decode_image(path: Path, size: int | None = None) -> np.ndarray:
-    """One JPEG/PNG -> uint8 ``(3, H, W)`` RGB, optionally resized; an unreadable file raises :class:`InputError`."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    """One JPEG/PNG -> uint8 ``(3, H, W)`` RGB, optionally resized.
+
+    An unreadable, undecodable or truncated (JPEG without its end-of-image marker) file raises
+    :class:`InputError` naming it.
+    """
+    from afford.imagery.local import jpeg_end
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as e:
+        raise InputError(f"cannot read image: {e.strerror or e}", path=path) from None
+    if data[:2] == b"\xff\xd8" and jpeg_end(data) is None:  # OpenCV fills a cut-short JPEG with grey, silently
+        raise InputError("truncated or not a JPEG: no end-of-image marker", path=path)
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
         raise InputError("cannot decode image", path=path)
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)

@@ -57,11 +57,45 @@ def _register_symbolics(opset: int) -> None:
     torch.onnx.register_custom_op_symbolic("aten::rad2deg", rad2deg, opset)
 
 
+def max_opset() -> int:
+    """The highest opset the installed PyTorch exporter can write."""
+    try:
+        from torch.onnx import _constants
+
+        return int(_constants.ONNX_MAX_OPSET)
+    except (ImportError, AttributeError):  # a private module: newer PyTorch may move it
+        return 10**6
+
+
+def check_export_args(path: str | Path, *, opset: int = MIN_OPSET, tolerance: float = 1e-3) -> None:
+    """Raise :class:`InputError` for an opset outside ``[17, max_opset()]``, a tolerance that is not a
+    number >= 0, or an output path that cannot become a file (an existing folder, or below a file);
+    cheap, so callers check before loading a run."""
+    if not tolerance >= 0:  # also NaN
+        raise InputError(f"tolerance must be >= 0, got {tolerance:g}")
+    top = max_opset()
+    if not MIN_OPSET <= opset <= top:
+        raise InputError(f"opset must be between {MIN_OPSET} and {top} (this PyTorch's exporter), got {opset}")
+    path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder; give the .onnx file to write", path=path)
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise InputError(f"cannot write below {parent}: it is a file, not a folder", path=path)
+            break
+
+
 def _max_diff(name: str, a: np.ndarray, b: np.ndarray) -> float:
-    if name == "heading_angle":
-        d = np.abs((a.astype(np.float64) - b + 180.0) % 360.0 - 180.0)  # on the circle: 180 and -180 agree
-    else:
-        d = np.abs(a.astype(np.float64) - b.astype(np.float64))
+    """Largest absolute difference; ``inf`` where only one side is NaN (equal values, infinities too, agree)."""
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        if name == "heading_angle":
+            d = np.abs((a - b + 180.0) % 360.0 - 180.0)  # on the circle: 180 and -180 agree
+        else:
+            d = np.abs(a - b)
+    d = np.where((a == b) | (np.isnan(a) & np.isnan(b)), 0.0, d)
+    d = np.where(np.isnan(d), np.inf, d)  # NaN on one side only, or inf against a finite value
     return float(d.max()) if d.size else 0.0
 
 
@@ -92,7 +126,8 @@ def export_onnx(
     Raises
     ------
     InputError
-        For an opset below 17, or when the outputs differ by more than ``tolerance``.
+        For an opset outside ``[17, max_opset()]``, a ``path`` that is a folder, or when the outputs
+        differ by more than ``tolerance`` (a NaN on one side only counts as an infinite difference).
     """
     import onnx
     import onnxruntime as ort
@@ -100,8 +135,7 @@ def export_onnx(
 
     from afford import __version__
 
-    if opset < MIN_OPSET:
-        raise InputError(f"opset must be >= {MIN_OPSET}, got {opset}")
+    check_export_args(path, opset=opset, tolerance=tolerance)
     model = run.model.eval()
     size = int(model.input_size)
     rng = np.random.default_rng(seed)

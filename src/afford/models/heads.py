@@ -154,7 +154,7 @@ class Heads(nn.Module):
     def decode(self, outputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Raw outputs -> predictions in label units.
 
-        ``heading_angle`` degrees in (-180, 180]; ``distance_to_intersection`` metres; ``num_lanes`` int64
+        ``heading_angle`` degrees in (-180, 180]; ``distance_to_intersection`` metres (>= 0); ``num_lanes`` int64
         in 1..3 plus ``num_lanes_proba`` ``(N, 3)`` (one-hot of the rounded value in ``paper`` mode);
         binary tasks the probability of class 1.
         """
@@ -167,7 +167,8 @@ class Heads(nn.Module):
                 deg = out[:, 0] if self.loss_mode == "paper" else torch.rad2deg(torch.atan2(out[:, 0], out[:, 1]))
                 pred[t] = 180.0 - torch.remainder(180.0 - deg, 360.0)
             elif kind == "regression":
-                pred[t] = out[:, 0] if self.loss_mode == "paper" else out[:, 0] * self.dist_std_m + self.dist_mean_m
+                metres = out[:, 0] if self.loss_mode == "paper" else out[:, 0] * self.dist_std_m + self.dist_mean_m
+                pred[t] = metres.clamp(min=0.0)  # a distance ahead is never negative
             else:
                 n = len(NUM_LANES_CLASSES)
                 if self.loss_mode == "paper":

@@ -11,7 +11,7 @@ output layers, biases or BatchNorm; training turns it into the equivalent weight
 as Keras's default ``glorot_uniform``, biases at zero.
 
 With one output at 227x227 this has 214,127,169 trainable parameters (43,264 flattened features,
-177 M of them in the first Dense layer) and costs about 7.3 GMAC per image forward.
+177 M of them in the first Dense layer) and costs about 7.06 GMAC (14.1 GFLOPs) per image forward.
 """
 
 from __future__ import annotations
