@@ -197,6 +197,19 @@ def test_one_renderer_per_source_whichever_threads_ask_first(egl, road):
         src.close()
 
 
+def test_a_closed_renderer_says_so_and_closing_twice_is_harmless(egl, road):
+    # Both were unclear: a second close() and a render after close() raised from freed GL objects.
+    src = SynthSource(road, n_panos=1, seed=0, weather=("clear",), frontage=False, furniture=False, traffic_density=0.0)
+    renderer = src.renderer
+    src.close()
+    src.close()
+    renderer.close()
+    with pytest.raises(RuntimeError, match="this Renderer is closed"):
+        renderer.render_views(0.0, 0.0, [0.0], src._lighting(0), src._traffic(0), size=(16, 16), fov_deg=100.0)
+    assert src.render_views(0, [0.0], size=(16, 16)).shape == (1, 16, 16, 3)  # the source makes a new one
+    src.close()
+
+
 def _yellow_px(img: np.ndarray) -> int:
     """Pixels of yellow paint (red and green well above blue) in a view's lower half."""
     c = img[img.shape[0] // 2 + 4 :].astype(np.int64)

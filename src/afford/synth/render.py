@@ -13,6 +13,7 @@ tested, one multi-draw), moving cars (instanced), then the sky where nothing was
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 from dataclasses import dataclass
@@ -152,6 +153,7 @@ class Renderer:
         self.ctx = ctx or create_context()
         self._lock = threading.Lock()
         self._fbos: dict[tuple[int, int, bool], object] = {}
+        self._closed = False
         # EGL makes a new context current in the creating thread, where it would stay: another thread
         # could then not make it current (EGL_BAD_ACCESS, which glcontext ignores) and its GL calls fail.
         # The block's exit leaves it current nowhere.
@@ -240,7 +242,7 @@ class Renderer:
         per_batch = max(1, _MAX_FBO_PX // w)
         out = np.empty((len(yaws), h, w, 3), dtype=np.uint8)
         half_fov = fov_deg / 2.0 + 2.0
-        with self._lock, self.ctx:
+        with self._current():
             self._set_traffic(traffic)
             for b0 in range(0, len(yaws), per_batch):
                 chunk = yaws[b0 : b0 + per_batch]
@@ -265,7 +267,7 @@ class Renderer:
         proj = perspective(face / tile, face / tile, _NEAR_M, self.config.draw_distance_m + 200.0)
         cam_f, cam_r, cam_u = camera_basis(heading_grid_deg)
         basis = np.stack([cam_r, cam_f, cam_u])  # camera-frame (x right, y forward, z up) -> world
-        with self._lock, self.ctx:
+        with self._current():
             self._set_traffic(traffic)
             atlas = self._fbo((3 * tile, 2 * tile), texture=True)
             atlas.use()
@@ -342,9 +344,21 @@ class Renderer:
         ]  # fmt: skip
         return np.concatenate([np.asarray(r, dtype=np.float64).reshape(-1) for r in rows]).astype("f4").tobytes()
 
-    def close(self) -> None:
-        """Release the GL context and everything in it."""
+    @contextlib.contextmanager
+    def _current(self):
+        """Hold the lock with the context current; a closed renderer raises instead of touching freed GL."""
         with self._lock:
+            if self._closed:
+                raise RuntimeError("this Renderer is closed; make a new one (SynthSource does so by itself)")
+            with self.ctx:
+                yield
+
+    def close(self) -> None:
+        """Release the GL context and everything in it; a second call does nothing."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
             with self.ctx:  # the framebuffers are deleted in this context, not whichever is current here
                 for fbo in self._fbos.values():
                     fbo.release()

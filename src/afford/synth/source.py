@@ -216,10 +216,14 @@ class SynthSource:
         return d
 
     def close(self) -> None:
-        """Release the GL context (the source can render again afterwards; it makes a new one)."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Release the GL context (the source can render again afterwards; it makes a new one).
+
+        Safe beside other threads: a render already under way finishes first (the renderer's lock).
+        """
+        with self._lazy:
+            renderer, self._renderer = self._renderer, None
+        if renderer is not None:
+            renderer.close()
 
     def __enter__(self) -> SynthSource:
         return self
