@@ -20,7 +20,7 @@ rotate the sphere? Three independent checks, on every panorama tilted more than 
    ``elevation_egm96_m`` and the positions) is compared with the slope the metadata predict in that
    direction.
 
-Results go to ``bench/out/study_gsv_tilt.json``; docs/gsv-tilt.md reports them. Not part of
+Results go to ``bench/out/study_gsv_tilt_<min><band>.json``; docs/gsv-tilt.md reports them. Not part of
 ``make bench`` (about 2 minutes for the 76 panoramas tilted more than 10 deg).
 """
 
