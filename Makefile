@@ -22,7 +22,7 @@ test: $(STAMP)
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -n 2 --timeout 600 $(PYTEST_ARGS)
 
 bench: $(STAMP)
-	$(BIN)/python bench/run.py $(if $(ONLY),--only $(ONLY),)
+	$(BIN)/python bench/run.py $(if $(ONLY),--only $(ONLY),) $(if $(QUICK),--quick,)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests bench

@@ -1,8 +1,10 @@
 """Crawl bookkeeping and Street View download speed, against what a user would otherwise use.
 
 1. State cost per panorama as the crawl grows: our SQLite journal (one
-   transaction: mark done + enqueue links) vs a ``crawl_state.json`` rewritten
-   atomically after every panorama (the obvious alternative).
+   transaction: mark done + enqueue links; WAL, ``synchronous=NORMAL``, so no
+   fsync per commit) vs a ``crawl_state.json`` rewritten atomically after every
+   panorama with ``json.dump`` (the obvious alternative; not fsynced either, so
+   both survive a killed process and neither promises to survive an OS crash).
 2. Panoramas per second from a local replay server with per-tile latency:
    our path (streetlevel's URLs and parser, afford's HttpClient, tiles in
    threads, JPEG to disk) vs streetlevel's own stitcher
@@ -12,6 +14,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 import tempfile
 import time
@@ -24,7 +27,7 @@ from rich.table import Table
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from afford._http import HttpClient, HttpConfig  # noqa: E402
-from afford._io import write_json_atomic  # noqa: E402
+from afford._io import atomic_open  # noqa: E402
 from afford.imagery.crawl import CrawlState  # noqa: E402
 from replay_server import ReplayServer, Response  # noqa: E402
 
@@ -48,7 +51,10 @@ def _state_costs(n_known: int, n_updates: int) -> tuple[float, float]:
         for i in range(n_updates):
             doc["items"][ids[i]] = {"level": 1, "status": "done", "record": {"lat": 1.0, "lon": 2.0}}
             doc["items"][f"n{i}a"] = doc["items"][f"n{i}b"] = {"level": 2, "status": "pending"}
-            write_json_atomic(path, doc)
+            # Atomic (temporary file + rename) but not fsynced: what the journal's WAL with
+            # synchronous=NORMAL also guarantees, a killed process loses nothing, an OS crash may.
+            with atomic_open(path, "w", durable=False, encoding="utf-8") as f:
+                json.dump(doc, f)
         json_ms = (time.perf_counter() - t0) / n_updates * 1e3
     return sql_ms, json_ms
 

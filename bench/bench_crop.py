@@ -29,14 +29,20 @@ YAWS_8 = [-157.5, -112.5, -67.5, -22.5, 22.5, 67.5, 112.5, 157.5]
 
 
 def _rate(fn, n_per_call: int, budget_s: float) -> float:
-    """Best-of-3 crops per second of ``fn`` (each call makes ``n_per_call`` crops)."""
+    """Best-of-3 crops per second of ``fn`` (each call makes ``n_per_call`` crops).
+
+    ``fn`` gets a call index that keeps counting across the three rounds: the "cold" cases derive a
+    new yaw or tilt from it, and an index restarting at 1 each round would ask the second and third
+    rounds for the first round's yaws again, which a cache holding them then serves (py360convert's
+    8 grids, our 64 tables: a round of fewer calls than that, as in a quick run, timed hits).
+    """
     fn(0)
-    best = 0.0
+    best, index = 0.0, 1
     for _ in range(3):
         calls, t0 = 0, time.perf_counter()
         while (elapsed := time.perf_counter() - t0) < budget_s / 3 or calls < 3:
-            fn(calls + 1)
-            calls += 1
+            fn(index)
+            calls, index = calls + 1, index + 1
         best = max(best, calls * n_per_call / elapsed)
     return best
 
