@@ -58,6 +58,9 @@ def test_evaluate_writes_every_file_with_every_task(report, toy):
     on_disk = json.loads((out / "metrics.json").read_text())
     assert on_disk["tasks"].keys() == set(TASK_NAMES)
     assert on_disk["dataset"]["views_sha256"] == metrics["dataset"]["views_sha256"]
+    (own,) = on_disk["training_overlap"]  # no --init-from: the run's own dataset, whose test area it never trained on
+    assert own["found"] and own["dataset"] == str(toy.resolve()) and own["n_evaluated_panoramas"] > 0
+    assert ("**Training overlap**" in (out / "report.md").read_text()) == (own["n_near_training"] > 0)
     assert on_disk["run"]["config"]["model"] == "afford-net" and on_disk["same_dataset_as_training"] is True
     assert on_disk["bootstrap"] == "pano"
     for task, res in on_disk["tasks"].items():

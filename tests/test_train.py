@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -581,7 +582,7 @@ def test_a_lone_last_sample_joins_the_previous_batch():
     assert [_n_batches(n, 8) for n in (1, 7, 8, 9, 10, 17)] == [1, 1, 1, 1, 2, 2]
 
 
-def test_init_from_fine_tunes_from_another_runs_weights(tmp_path):
+def test_init_from_fine_tunes_from_another_runs_weights(tmp_path, monkeypatch):
     """--init-from starts from the given run's best weights; a mismatched model is one clear error."""
     import torch
 
@@ -605,6 +606,11 @@ def test_init_from_fine_tunes_from_another_runs_weights(tmp_path):
     wrong = TrainConfig(**{**tuned.to_dict(), "tasks": ("heading_angle",), "dataset": "", "dataset_hash": ""})
     with pytest.raises(InputError, match="checkpoint is for tasks"):
         train(data, wrong, tmp_path / "bad", progress=False)
+    # A relative --init-from is stored absolute (afford evaluate follows it to the pre-training data).
+    monkeypatch.chdir(tmp_path)
+    rel = TrainConfig(**{**tuned.to_dict(), "tasks": base.tasks, "init_from": "pre", "dataset": "", "dataset_hash": ""})
+    train(data, rel, tmp_path / "ft_rel", progress=False)
+    assert json.loads((tmp_path / "ft_rel" / "config.json").read_text())["init_from"] == str((tmp_path / "pre").resolve())
 
 
 # ----------------------------------------------------------------------------- review fixes

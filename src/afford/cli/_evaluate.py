@@ -56,6 +56,10 @@ def register(app: typer.Typer) -> None:
                 verdict += "; predictions collapsed to one answer"
             console.print(f"{task}: {p} model {m['model']['value']:.4g} vs baseline {m['baseline']['value']:.4g} "
                           f"({verdict}, n={res['n_evaluated']})")
+        from afford.evaluate.overlap import overlap_warnings
+
+        for warning in overlap_warnings(metrics.get("training_overlap", [])):
+            console.print(f"[yellow]warning: {warning}[/yellow]", soft_wrap=True)
         console.print(f"report: {out / 'report.md'}")
 
     @app.command()

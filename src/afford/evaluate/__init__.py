@@ -545,6 +545,7 @@ def evaluate(
     """
     from afford import __version__
     from afford.dataset.reader import images_fingerprint, read_views, views_hash
+    from afford.evaluate.overlap import training_overlap
     from afford.train import load_run
 
     loaded = run if hasattr(run, "predict") else None
@@ -653,6 +654,7 @@ def evaluate(
         "baseline_dataset": str(base_src),
         "n_baseline_train": len(train),
         "same_dataset_as_training": views_sha in _flat_strings(run_config),
+        "training_overlap": training_overlap(run_config, run_dir, rows),
         "tasks": results,
         "figures": figures,
         "thresholds": {t: thresholds[t] for t in tasks if BY_NAME[t].kind == "binary"},

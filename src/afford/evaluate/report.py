@@ -12,6 +12,7 @@ from typing import Any
 
 from afford._errors import DataNotFoundError, InputError
 from afford.evaluate.metrics import METRICS, PRIMARY_METRIC, predictions_collapsed
+from afford.evaluate.overlap import overlap_warnings
 from afford.label.affordances import BY_NAME, TASK_NAMES
 
 #: Published numbers for context only: THEIR models on THEIR San Francisco data (not comparable to ours).
@@ -202,6 +203,8 @@ def render_report(metrics: dict[str, Any]) -> str:
         lines += [f"> Note: split `{metrics['split']}` is not the held-out test split.", ""]
     if metrics.get("same_dataset_as_training"):
         lines += ["> The run was trained on this same dataset (its views.parquet hash matches).", ""]
+    for warning in overlap_warnings(metrics.get("training_overlap", [])):
+        lines += [f"> **Training overlap**: {warning}.", ""]
     lines += ["## Summary", "", "| affordance | n | primary metric | model [95% CI] | baseline [95% CI] | beats baseline |",
               "|---|---|---|---|---|---|"]
     for task in TASK_NAMES:

@@ -17,9 +17,11 @@ from afford.models import LOSS_MODES, model_entry
 AUGMENT_MODES: tuple[str, ...] = ("label-safe", "paper", "none")
 DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
-# Fields that may change when a run is resumed (they do not change what is being trained).
+# Fields that may change when a run is resumed (they do not change what is being trained; ``init_from``
+# only seeds a run's first step, and older runs stored it relative to the folder they were started in).
 RESUMABLE_FIELDS = frozenset(
-    {"epochs", "max_minutes", "workers", "device", "compile", "checkpoint_minutes", "checkpoint_every", "afford_version"}
+    {"epochs", "max_minutes", "workers", "device", "compile", "checkpoint_minutes", "checkpoint_every", "afford_version",
+     "init_from"}
 )
 
 

@@ -338,15 +338,17 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
 
 
 def _resolve(config: TrainConfig, dataset_dir: str | Path) -> TrainConfig:
-    """Fill in the input size (the model's native one if unset), the dataset path and its hash."""
+    """Fill in the input size (the model's native one if unset), the dataset path and its hash, and
+    make ``init_from`` absolute (``afford evaluate`` follows it to the pre-training data)."""
     read_views(dataset_dir, tasks=config.tasks, check_images=False)  # clear errors before hashing
     size = config.input_size or model_entry(config.model).input_size
     precision = config.precision
     if precision == "auto":
         cuda = config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available())
         precision = "bf16" if cuda or _cpu_fast_path()[1] else "fp32"
+    init_from = str(Path(config.init_from).resolve()) if config.init_from else ""  # findable from any folder
     return replace(config, input_size=size, precision=precision, dataset=str(Path(dataset_dir).resolve()),
-                   dataset_hash=views_hash(dataset_dir))  # fmt: skip
+                   dataset_hash=views_hash(dataset_dir), init_from=init_from)  # fmt: skip
 
 
 def _cpu_fast_path() -> tuple[bool, bool]:
