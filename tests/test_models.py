@@ -19,15 +19,7 @@ from afford.models import (
 )
 from afford.models.heads import Heads
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread per test process: `make test` runs 2 workers on 2 cores, and oversubscribed
-    OpenMP threads slow these small convolutions down 50-fold."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize("name", list_models())

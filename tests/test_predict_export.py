@@ -22,13 +22,7 @@ from afford.evaluate.predict import iter_predictions, predict_images
 from afford.train import TrainConfig, load_run
 from afford.train.run import build_model, save_checkpoint
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _write_run(root: Path, **config) -> Path:

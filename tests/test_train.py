@@ -44,13 +44,7 @@ def _tiny_slowbn(*, tasks, input_size, loss):
     return AffordanceModel(name="test-tiny-slowbn", trunk=trunk, heads=Heads(64, tasks, loss), input_size=input_size)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread: `make test` runs 2 workers on 2 cores (oversubscription is 50x slower here)."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 import shapely
 
 from afford.geo import LocalFrame
@@ -99,10 +100,12 @@ def training_overlap(run_config: dict[str, Any], run_dir: str | Path, evaluated:
         row = {**src, "radius_m": float(radius_m), "n_evaluated_panoramas": int(len(ev)),
                "n_near_training": None, "n_training_panoramas": None}  # fmt: skip
         if src["found"]:
-            views = pd.read_parquet(Path(src["dataset"]) / "views.parquet", columns=None)
+            path = Path(src["dataset"]) / "views.parquet"
+            columns = [c for c in ("pano_id", "lat", "lon", "split") if c in pq.read_schema(path).names]
+            views = pd.read_parquet(path, columns=columns)  # positions only: a country's views.parquet is large
             if "split" in views.columns:
                 views = views[views["split"] == "train"]
-            tr = _panoramas(views) if {"pano_id", "lat", "lon"} <= set(views.columns) else pd.DataFrame()
+            tr = _panoramas(views) if len(columns) >= 3 else pd.DataFrame()
             row["n_training_panoramas"] = int(len(tr))
             row["n_near_training"] = _n_near(ev, tr, radius_m)
         out.append(row)
@@ -115,9 +118,9 @@ def _n_near(ev: pd.DataFrame, tr: pd.DataFrame, radius_m: float) -> int:
         return 0
     lat = np.concatenate([ev["lat"].to_numpy(np.float64), tr["lat"].to_numpy(np.float64)])
     lon = np.concatenate([ev["lon"].to_numpy(np.float64), tr["lon"].to_numpy(np.float64)])
-    frame = LocalFrame.around(lat, lon)
-    ex, ey = frame.to_xy(ev["lat"].to_numpy(np.float64), ev["lon"].to_numpy(np.float64))
-    tx, ty = frame.to_xy(tr["lat"].to_numpy(np.float64), tr["lon"].to_numpy(np.float64))
+    x, y = LocalFrame.around(lat, lon).to_xy(lat, lon)
+    n = len(ev)
+    ex, ey, tx, ty = x[:n], y[:n], x[n:], y[n:]
     tree = shapely.STRtree(shapely.points(np.column_stack([tx, ty])))
     hit, _ = tree.query(shapely.points(np.column_stack([ex, ey])), predicate="dwithin", distance=radius_m)
     return int(len(np.unique(hit)))
