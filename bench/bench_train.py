@@ -13,13 +13,15 @@ batch 1 and batch 32 (``torch.no_grad``, eval mode). The paper model (~7 GMAC pe
 only gets a handful of steps. Every number printed is measured in this run.
 
 What the fast path gains depends on the CPU. With native bf16 (AVX512-BF16 or AMX) it trains in
-bf16 autocast: an earlier session's machine measured afford-net 218 -> 464 images/s (2.13x). Without
-it the arithmetic stays fp32 and only the layout changes: on this project's current machine (AMD
-EPYC, Zen 1: AVX2 with 128-bit FMA units, no native bf16) channels_last gives 1.11-1.27x, and the
-printed GFLOP/s show why little is left to gain: the two cores' fp32 peak is ~64 GFLOP/s (16 FLOP
-per cycle per core at the 2.0 GHz the VM reports) and eager training, run alone, already reaches
-~38 of it; bf16 autocast there would be emulated, so the fast path leaves it off. Nor does splitting
-the cores help (``bench/study_cpu_parallel.py``): two gloo DDP processes with one thread and batch 16
+bf16 autocast: on a 2-core Intel Xeon VM with AMX (this stop's machine) afford-net trained 183 -> 362
+images/s (1.97x; an earlier machine with AVX512-BF16: 218 -> 464, 2.13x). ``seff-alexnet`` gains
+little there (1.03x): its step is mostly RMSprop over 57 M parameters, bf16 weight casts and LRN, not
+convolution. Without native bf16 the arithmetic stays fp32 and only the layout changes: on an AMD
+EPYC VM (Zen 1: AVX2 with 128-bit FMA units) channels_last gave 1.11-1.27x, and the printed GFLOP/s
+showed why little was left to gain: the two cores' fp32 peak is ~64 GFLOP/s (16 FLOP per cycle per
+core at the 2.0 GHz the VM reports) and eager training, run alone, already reached ~38 of it; bf16
+autocast there would be emulated, so the fast path leaves it off. Nor does splitting the cores help
+(``bench/study_cpu_parallel.py``, on the AMD VM): two gloo DDP processes with one thread and batch 16
 each trained 103.1 (NCHW) / 117.8 (channels_last) images/s against 107.9 / 129.5 for one process
 with two threads; a profile of the channels_last step is 55 % convolution backward, 23 % forward,
 9 % BatchNorm, 3 % optimizer.
@@ -52,7 +54,9 @@ PLAN = {
     "seff-alexnet": {"full": (16, 4, 5), "quick": (8, 1, 2)},
     "paper": {"full": (8, 3, 3), "quick": (2, 1, 1)},
 }
-ROUNDS = {"full": 5, "quick": 1}  # alternating eager / fast rounds for afford-net (the speed-up target)
+# alternating eager / fast rounds: afford-net (the speed-up target) gets the most; one round of the big
+# two was noise-dominated (seff-alexnet read 0.91x in one run, 1.15x as the median of three rounds)
+ROUNDS = {"full": {"afford-net": 5, "seff-alexnet": 3, "paper": 3}, "quick": {}}
 QUICK_SKIP_ONNX = {"paper"}  # exporting 214 M parameters alone takes longer than a quick run may
 
 
@@ -191,7 +195,7 @@ def run(console, quick: bool) -> None:
         # Eager and fast alternate, ``rounds`` times each, and each keeps its median rate: a shared
         # machine's load drifts over a minute, and measuring one path after the other would charge
         # that drift to one of them.
-        rounds = ROUNDS[plan_key] if name == "afford-net" else 1
+        rounds = ROUNDS[plan_key].get(name, 1)
         eager_runs, fast_runs = [], []
         for _ in range(rounds):
             eager_runs.append(train_rate(name, size, batch, steps, channels_last=False, bf16=False))

@@ -34,9 +34,9 @@ rates; the comparison says afford-net is at least as accurate here, not that ``p
 One seed per row; over seeds 0-2 afford-net's heading error was 3.1-7.4 deg in fp32 and 4.2-5.5 deg
 with bf16 autocast (distance 1.6-2.6 m vs 1.5-2.0 m): no systematic cost of the bf16 CPU path.
 
-Speed (``bench/bench_train.py``, this 2-core CPU, batch 32 vs 8): afford-net trains 238 images/s
-eager (343 with channels_last + bf16), ``paper`` at 227 px 1.6 (2.1): 149x (163x) faster; forward
-0.118 vs 14.1 GFLOPs per image; 1.1 M vs 214 M parameters.
+Speed (``bench/bench_train.py``, a 2-core Intel Xeon VM with AMX, batch 32 vs 8): afford-net trains
+183 images/s eager (362 with channels_last + bf16), ``paper`` at 227 px 1.6 (3.0): 114x (120x)
+faster; forward 0.118 vs 14.1 GFLOPs per image; 1.1 M vs 214 M parameters.
 """
 
 from __future__ import annotations
