@@ -15,7 +15,7 @@ only gets a handful of steps. Every number printed is measured in this run.
 What the fast path gains depends on the CPU. With native bf16 (AVX512-BF16 or AMX) it trains in
 bf16 autocast: on a 2-core Intel Xeon VM with AMX (this stop's machine) afford-net trained 183 -> 362
 images/s (1.97x; an earlier machine with AVX512-BF16: 218 -> 464, 2.13x). ``seff-alexnet`` gains
-little there (1.03x): its step is mostly RMSprop over 57 M parameters, bf16 weight casts and LRN, not
+little there (1.03x): its step is mostly RMSprop over 57 M parameters, bf16 casts and LRN, not
 convolution. Without native bf16 the arithmetic stays fp32 and only the layout changes: on an AMD
 EPYC VM (Zen 1: AVX2 with 128-bit FMA units) channels_last gave 1.11-1.27x, and the printed GFLOP/s
 showed why little was left to gain: the two cores' fp32 peak is ~64 GFLOP/s (16 FLOP per cycle per

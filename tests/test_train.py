@@ -724,8 +724,9 @@ def test_resume_elsewhere_keeps_the_precision_auto_chose(small, tmp_path, monkey
     import afford.train.loop as loop
 
     out = tmp_path / "run"
+    monkeypatch.setattr(loop, "_cpu_fast_path", lambda: (True, False))  # a CPU without native bf16
     train(small, _cfg(epochs=1), out, progress=False)
-    assert TrainConfig.load(out / "config.json").precision == "fp32"  # this CPU: no native bf16
+    assert TrainConfig.load(out / "config.json").precision == "fp32"
     monkeypatch.setattr(loop, "_cpu_fast_path", lambda: (True, True))  # a machine with native bf16
     assert train(small, _cfg(epochs=2), out, resume=True, progress=False).epochs_done == 2
     assert TrainConfig.load(out / "config.json").precision == "fp32"
@@ -765,3 +766,72 @@ def test_neighbouring_seeds_do_not_share_shuffles():
 
     assert not np.array_equal(order(0, 1), order(1, 0))
     assert np.array_equal(order(3, 2), order(3, 2))
+
+
+def test_a_ctrl_c_after_a_budget_stop_keeps_the_best_pt_it_made(small, tmp_path, monkeypatch):
+    # A --max-minutes stop in epoch 1 competes for best.pt; a Ctrl-C later in that same epoch (made
+    # to be resumed) must not overwrite it: its validation never competes, so best.pt would end up
+    # holding a state whose loss is not the run's best (here 5.0 where the budget stop's is 1.0).
+    import afford.train.loop as loop
+
+    steps, requested, validate = [], loop._StopFlag.requested, loop._validate
+    fake_val = {2: 1.0, 4: 5.0, 5: 3.0, 10: 4.0}  # the validation loss at each validated step
+
+    def budget_ends_at_step_2(self):
+        self.stopped = self.stopped or (bool(steps) and steps[-1] == 2 and len(steps) == 2)
+        return requested(self)
+
+    def scripted_validation(*args, **kwargs):
+        return {**validate(*args, **kwargs), "total": fake_val[steps[-1]]}
+
+    def interrupt(step):
+        steps.append(step)
+        if step == 4:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(loop, "_validate", scripted_validation)
+    monkeypatch.setattr(loop._StopFlag, "requested", budget_ends_at_step_2)
+    out, cfg = tmp_path / "run", _cfg(checkpoint_every=0)
+    assert train(small, cfg, out, progress=False, on_step=steps.append).step == 2
+    assert load_checkpoint(out / "best.pt")["step"] == 2
+    with pytest.raises(KeyboardInterrupt):
+        train(small, cfg, out, resume=True, progress=False, on_step=interrupt)
+    assert load_checkpoint(out / "best.pt")["step"] == 2  # not the Ctrl-C's state (val 5.0)
+    result = train(small, cfg, out, resume=True, progress=False, on_step=steps.append)
+    assert result.best_val == 1.0 and load_checkpoint(out / "best.pt")["step"] == 2
+
+
+def _ddp_crashing_worker(rank, world, port, dataset, out, cfg_dict, crash_at):
+    """A DDP process that raises at step ``crash_at`` (0: resumes the run instead)."""
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world), LOCAL_RANK=str(rank))  # fmt: skip
+    torch.set_num_threads(1)
+
+    def crash(step):
+        if step == crash_at:
+            raise _Crash
+
+    try:
+        train(dataset, TrainConfig.from_dict(cfg_dict), out, resume=crash_at == 0, progress=False,
+              on_step=crash)  # fmt: skip
+    except _Crash:
+        pass
+
+
+def test_ddp_resume_mid_epoch_keeps_every_process_train_loss(tmp_path):
+    """last.pt holds the epoch's train-loss sums of every process, not only rank 0's: the train rows
+    of a DDP run resumed after a crash mid-epoch are the uninterrupted run's."""
+    ds = make_toy_dataset(tmp_path / "toy", 48, seed=8, size=32)
+    cfg = _cfg(model="test-tiny-nobn", tasks=("heading_angle", "bike_lane"), augment="none",
+               epochs=1, batch_size=4, precision="fp32").to_dict()  # fmt: skip
+
+    def ddp(out, crash_at):
+        torch.multiprocessing.spawn(_ddp_crashing_worker, nprocs=2, join=True,
+                                    args=(2, _free_port(), ds, out, cfg, crash_at))  # fmt: skip
+
+    ddp(tmp_path / "full", -1)
+    ddp(tmp_path / "cut", 5)
+    assert load_checkpoint(tmp_path / "cut" / "last.pt")["step"] == 3  # mid-epoch checkpoint
+    ddp(tmp_path / "cut", 0)
+    full, cut = (pd.read_csv(tmp_path / r / "metrics.csv") for r in ("full", "cut"))
+    pd.testing.assert_frame_equal(cut, full, rtol=1e-5)

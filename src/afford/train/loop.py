@@ -219,7 +219,7 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         pos = _Progress(int(ckpt["epoch"]), int(ckpt["batch_in_epoch"]), int(ckpt["step"]), float(ckpt["best_val"]),
-                        # the epoch's train-loss sums are rank 0's own (under DDP the others restart theirs):
+                        # the epoch's train-loss sums, every process's: rank 0 carries them on
                         list(ckpt["history"]), dict(ckpt["epoch_sums"]) if dist.rank == 0 else {})  # fmt: skip
     model.to(device, memory_format=torch.channels_last)  # the layout cuDNN and oneDNN convolve fastest
     optimizer = _make_optimizer(model, config)
@@ -240,11 +240,14 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                           f"last finite state; try a lower --lr (now {config.lr:g})", path=out)
 
     def save(name: str) -> None:
-        # Checked on every process (DDP keeps the weights equal), so all stop together; never saves NaN weights.
+        # Called on every process at the same step (DDP keeps the weights equal), so all stop
+        # together; never saves NaN weights. Under DDP the epoch's train-loss sums are summed over
+        # the processes first: a resumed rank 0 carries on every process's, not only its own.
         if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
             raise diverged("a weight is not finite")
+        sums = _all_reduced(pos.sums, config.tasks, dist) if dist.world > 1 else pos.sums
         if dist.rank == 0:
-            save_checkpoint(out / name, _checkpoint(model, optimizer, config, pos))
+            save_checkpoint(out / name, _checkpoint(model, optimizer, config, pos, sums))
 
     stop, last_save = _StopFlag(deadline), time.monotonic()
     stopped_val = math.inf  # validation loss where a stop cut the first epoch short (best.pt until an epoch ends)
@@ -282,7 +285,8 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                     if dist.any(stop.requested()):  # every process must leave at the same step
                         stop.stopped = True
                         break
-                    if _checkpoint_due(config, pos.step, last_save):
+                    due = _checkpoint_due(config, pos.step, last_save)
+                    if dist.any(due):  # at the same step on every process: save() all-reduces
                         save("last.pt")
                         last_save = time.monotonic()
                 # End of the epoch, or of the time budget / Ctrl-C mid-epoch: validate, record, keep best and last.
@@ -301,9 +305,10 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                 rows_out = _metric_rows(epoch_label, pos.step, _all_reduced(pos.sums, config.tasks, dist), val, config.tasks)
                 _log_tensorboard(writer, rows_out, pos.step)
                 # Only finished epochs enter last.pt's history (metrics.csv shows a stop's validation until
-                # its epoch finishes). A Ctrl-C stop, made to be resumed, is best.pt only while no epoch has
-                # finished, so a resumed run writes the best.pt of an uninterrupted one; a stop by the time
-                # budget (--max-minutes) is the run's result, so its state competes for best.pt.
+                # its epoch finishes). A Ctrl-C stop, made to be resumed, is best.pt only while
+                # nothing has competed for it (no epoch end, no budget stop), so a resumed run
+                # writes the best.pt of an uninterrupted one; a stop by the time budget
+                # (--max-minutes) is the run's result, so its state competes for best.pt.
                 budget_stop = not epoch_done and not dist.any(stop.interrupted)
                 if epoch_done or budget_stop:
                     if epoch_done:
@@ -312,7 +317,7 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                     if val["total"] < pos.best_val:
                         pos.best_val = val["total"]
                         save("best.pt")
-                elif not pos.history:
+                elif math.isinf(pos.best_val):  # an epoch end or a budget stop would have set it
                     stopped_val = val["total"]
                     save("best.pt")
                 save("last.pt")
@@ -660,14 +665,16 @@ def _log_tensorboard(writer, rows: list[dict], step: int) -> None:
     writer.flush()
 
 
-def _checkpoint(model, optimizer, config: TrainConfig, pos: _Progress) -> dict:
+def _checkpoint(model, optimizer, config: TrainConfig, pos: _Progress, sums: dict) -> dict:
+    """A checkpoint's contents; ``sums``: the epoch's train-loss sums, every process's."""
     rng = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         rng["cuda"] = torch.cuda.get_rng_state_all()
     return {
         "model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": pos.epoch,
         "batch_in_epoch": pos.batch, "step": pos.step, "rng": rng, "config": config.to_dict(),
-        "history": pos.history, "best_val": pos.best_val, "epoch_sums": {k: float(v) for k, v in pos.sums.items()},
+        "history": pos.history, "best_val": pos.best_val,
+        "epoch_sums": {k: float(v) for k, v in sums.items()},
     }  # fmt: skip
 
 
