@@ -423,3 +423,110 @@ def test_cli_split_like(world, tmp_path, capsys):
     assert meta["by"] == "like" and meta["reference_config"]["by"] == "latitude"
     assert main(["split", str(tmp_path / "other"), "--like", str(tmp_path / "nope")]) == 2
     assert "no views.parquet here" in capsys.readouterr().err
+
+
+def test_a_corrupt_views_parquet_or_split_json_is_one_clear_error(world, tmp_path, capsys):
+    # split, show and a rerun of build-dataset on a finished folder read views.parquet unguarded:
+    # a cut-short file gave a pyarrow traceback (exit 1), and so did a corrupt reference split.json.
+    net, folder, osm = world
+    out = tmp_path / "ds"
+    build = ["build-dataset", "--source", str(folder), "--osm", str(osm), "--out", str(out),
+             "--yaw-offsets", "0"]
+    assert main(build) == 0
+    assert main(["split", str(out), "--by", "latitude", "--test-fraction", "0.3",
+                 "--val-fraction", "0.2", "--buffer-m", "5"]) == 0
+    other = tmp_path / "other"
+    build_dataset(LocalFolderSource(folder), net, other, BuildConfig(yaw_offsets_deg=(0.0,)))
+    (out / "split.json").write_text("{not json")
+    assert main(["split", str(other), "--like", str(out), "--buffer-m", "5"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1].startswith(f"afford: error: {out / 'split.json'}: corrupt split.json")
+    good = (out / "views.parquet").read_bytes()
+    (out / "views.parquet").write_bytes(good[: len(good) // 2])
+    like = ["split", str(other), "--like", str(out)]
+    for argv in (["split", str(out)], ["show", str(out)], like, build):
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.splitlines()
+        assert err[-1].startswith(f"afford: error: {out / 'views.parquet'}: cannot read parquet")
+        assert not any("Traceback" in line for line in err), argv
+
+
+def test_a_resume_leaves_no_image_that_no_view_names(world, tmp_path):
+    # The source lost a panorama while the build was interrupted: its views were dropped from
+    # views.parquet but their JPEGs stayed in images/ (the format promises one image per view),
+    # and so did the temporary file of an image write a kill cut short.
+    net, folder, _ = world
+    cfg = BuildConfig(chunk_panos=3, yaw_offsets_deg=(0.0, 180.0))
+    with pytest.raises(KeyboardInterrupt):
+        build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg,
+                      progress=_interrupt_after(2))
+    images = tmp_path / "b" / "images"
+    assert (images / "p01_00.jpg").is_file()
+    (images / ".p07_00.jpg.x1y2z3.tmp").write_bytes(b"half a jpeg")  # as a kill leaves it
+    lines = (folder / "panoramas.csv").read_text().splitlines()
+    kept = [line for line in lines if not line.startswith("p01,")]
+    (folder / "panoramas.csv").write_text("\n".join(kept) + "\n")
+    again = build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg)
+    assert again.panoramas == 9
+    build_dataset(LocalFolderSource(folder), net, tmp_path / "c", cfg)
+    assert _digest(tmp_path / "b") == _digest(tmp_path / "c")
+
+
+def test_a_kill_while_a_finished_build_cleans_up_leaves_no_build_folder(world, tmp_path):
+    # dataset.json says complete before .build is removed: a kill in between left .build behind for
+    # good, as every later run returned early on the complete folder.
+    net, folder, _ = world
+    cfg = BuildConfig(chunk_panos=3, yaw_offsets_deg=(0.0,))
+    build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg)
+    (tmp_path / "b" / ".build").mkdir()
+    (tmp_path / "b" / ".build" / "part-000002.parquet").write_bytes(b"left over")
+    assert build_dataset(LocalFolderSource(folder), net, tmp_path / "b", cfg).already_complete
+    assert not (tmp_path / "b" / ".build").exists()
+
+
+def test_heading_deg_stays_below_360(world, tmp_path):
+    # The camera yaw was rounded to 6 decimals after the wrap to [0, 360): 359.99999995 gave 360.0.
+    net, _, _ = world
+    root = tmp_path / "src"
+    make_folder(root, n=1)
+    lines = (root / "panoramas.csv").read_text().splitlines()
+    pano = lines[1].replace(",0.0,", ",359.99999995,")
+    (root / "panoramas.csv").write_text(lines[0] + "\n" + pano + "\n")
+    cfg = BuildConfig(yaw_offsets_deg=(0.0, 90.0))
+    build_dataset(LocalFolderSource(root), net, tmp_path / "ds", cfg)
+    views = pd.read_parquet(tmp_path / "ds" / "views.parquet")
+    assert views["travel_heading_deg"].iloc[0] == 359.99999995
+    heading = views["heading_deg"]
+    assert ((heading >= 0) & (heading < 360)).all(), heading.tolist()
+    assert views["heading_deg"].tolist() == [0.0, 90.0]
+
+
+def test_bad_seeds_offsets_and_distances_are_refused_before_any_work(world, tmp_path, capsys):
+    # --seed -1 was a numpy traceback (split and build-dataset); --yaw-offsets 0,nan skipped every
+    # panorama and left a folder that refused the corrected command as "other arguments"; and
+    # --buffer-m nan silently split with no buffer at all.
+    _, folder, osm = world
+    out = tmp_path / "ds"
+    build = ["build-dataset", "--source", str(folder), "--osm", str(osm), "--out", str(out)]
+    for extra, msg in ((["--seed", "-1"], "seed must be"), (["--yaw-offsets", "0,nan"], "finite")):
+        assert main([*build, *extra]) == 2
+        assert msg in capsys.readouterr().err.splitlines()[-1]
+        assert not out.exists()
+    assert main([*build, "--yaw-offsets", "0"]) == 0
+    for extra, msg in ((["--seed", "-1"], "seed must be"), (["--buffer-m", "nan"], "buffer_m"),
+                       (["--block-m", "inf"], "block_m"),
+                       (["--like", str(out), "--buffer-m", "nan"], "buffer_m")):
+        capsys.readouterr()
+        assert main(["split", str(out), *extra]) == 2, extra
+        assert msg in capsys.readouterr().err.splitlines()[-1], extra
+
+
+def test_an_empty_panorama_file_is_skipped_not_a_traceback(world, tmp_path):
+    # A 0-byte JPEG (a download cut off before its first byte) made cv2.imdecode raise cv2.error,
+    # which ended the whole build with a traceback instead of skipping that panorama.
+    net, folder, _ = world
+    (folder / "panos" / "p04.jpg").write_bytes(b"")
+    result = build_dataset(LocalFolderSource(folder), net, tmp_path / "ds", BuildConfig(views_per_pano=1))
+    assert result.panoramas == 9 and [p for p, _ in result.skipped] == ["p04"]
+    assert "not a decodable image" in dict(result.skipped)["p04"]

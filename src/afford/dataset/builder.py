@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 from afford import __version__
 from afford._errors import InputError
 from afford._io import atomic_path, write_bytes_atomic, write_json_atomic
+from afford.dataset.reader import read_parquet_file
 from afford.geo import grid_bearing_deg, wrap_deg
 from afford.imagery.base import Panorama, PanoramaSource, check_pano_id, is_blank_or_partial
 from afford.imagery.crop import CropConfig, Cropper, PanoTilt
@@ -102,6 +103,10 @@ class BuildConfig:
             raise InputError(f"views_per_pano must be at least 1, got {self.views_per_pano}")
         if self.yaw_offsets_deg is not None and not self.yaw_offsets_deg:
             raise InputError("yaw_offsets_deg must list at least one offset")
+        if self.yaw_offsets_deg is not None and not np.isfinite(self.yaw_offsets_deg).all():
+            raise InputError(f"yaw_offsets_deg must be finite, got {list(self.yaw_offsets_deg)}")
+        if self.seed < 0:  # numpy seeds are non-negative
+            raise InputError(f"seed must be a non-negative integer, got {self.seed}")
         if not 1 <= self.jpeg_quality <= 100:
             raise InputError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
 
@@ -197,7 +202,8 @@ def build_dataset(
     result = BuildResult(out_dir=out)
     if state == "complete":
         result.already_complete = True
-        views = pd.read_parquet(out / "views.parquet")
+        shutil.rmtree(out / ".build", ignore_errors=True)  # killed after "complete", before cleanup
+        views = read_parquet_file(out / "views.parquet")
         result.views, result.panoramas = len(views), int(views["pano_id"].nunique())
         counts = json.loads((out / "dataset.json").read_text(encoding="utf-8")).get("counts", {})
         built = int(counts.get("panoramas", result.panoramas)) + int(counts.get("skipped_panoramas", 0))
@@ -349,7 +355,8 @@ def _one_pano(pano: Panorama, offsets: np.ndarray, out: Path, config: BuildConfi
         row = {
             "view_id": view_id, "image": f"images/{view_id}.jpg", "source": pano.source, "pano_id": pano.pano_id,
             "capture_date": pano.capture_date or "", "lat": float(pano.lat), "lon": float(pano.lon),
-            "heading_deg": float(round(yaw, 6)), "travel_heading_deg": float(pano.heading_deg),
+            "heading_deg": float(round(yaw, 6)) % 360.0,  # 359.9999996 rounds to 360: wrap again
+            "travel_heading_deg": float(pano.heading_deg),
             "yaw_offset_deg": float(offset), "pitch_deg": config.crop.pitch_deg, "fov_deg": config.crop.fov_deg,
         }
         for col in TRUE_POSE_COLUMNS:
@@ -390,6 +397,7 @@ def _finish(out: Path, meta: dict[str, Any], result: BuildResult, n_chunks: int,
         why = (f"all {len(skipped)} panoramas were skipped (first: {skipped[0][0]}: {skipped[0][1]})" if skipped
                else "the source gave no panoramas" + (f" ({unread} skipped while reading it: see the warnings)" if unread else ""))
         raise InputError(f"no views built: {why}", path=out)
+    _remove_stray_images(out / "images", set(views["image"].astype(str)))
     with atomic_path(out / "views.parquet") as tmp:
         pq.write_table(pa.Table.from_pandas(views, preserve_index=False), tmp)
     with atomic_path(out / "skipped.csv") as tmp:
@@ -404,6 +412,18 @@ def _finish(out: Path, meta: dict[str, Any], result: BuildResult, n_chunks: int,
     shutil.rmtree(out / ".build", ignore_errors=True)
     result.views, result.panoramas, result.skipped = counts["views"], counts["panoramas"], skipped
     return result
+
+
+def _remove_stray_images(images: Path, keep: set[str]) -> None:
+    """Delete every file under ``images`` no view names (``keep``: paths relative to the dataset).
+
+    They are views of panoramas the source lost while a build was interrupted, of a panorama skipped
+    after some of its views were written, and temporary files of image writes a kill cut short: the
+    format holds one image per view, and a resumed build the same files as an uninterrupted one.
+    """
+    for path in sorted(images.rglob("*")):
+        if path.is_file() and path.relative_to(images.parent).as_posix() not in keep:
+            path.unlink(missing_ok=True)
 
 
 _INT8 = ("drivable_heading", "intersection_ahead", "num_lanes", "wrong_way", "bike_lane")

@@ -61,10 +61,7 @@ def read_views(
         raise DataNotFoundError("dataset folder does not exist", path=root)
     if not path.is_file():
         raise DataNotFoundError("no views.parquet here: not a dataset folder (afford build-dataset writes one)", path=root)
-    try:
-        views = pd.read_parquet(path)
-    except Exception as exc:  # pyarrow raises several types for a corrupt file
-        raise InputError(f"cannot read parquet: {exc}", path=path) from exc
+    views = read_parquet_file(path)
     needed = [*REQUIRED_COLUMNS, *(BY_NAME[t].column for t in tasks)]
     if "distance_to_intersection" in tasks:
         needed.append("intersection_ahead")
@@ -93,6 +90,20 @@ def read_views(
         if absent:
             raise DataNotFoundError(f"{len(absent)} of {len(ok)} images missing, first: {absent[0]}", path=root)
     return views
+
+
+def read_parquet_file(path: str | Path) -> pd.DataFrame:
+    """``pd.read_parquet(path)``; a corrupt or cut-short file is one :class:`InputError` naming it.
+
+    Raises
+    ------
+    InputError
+        The file cannot be read as Parquet.
+    """
+    try:
+        return pd.read_parquet(path)
+    except Exception as exc:  # pyarrow raises several types for a corrupt file
+        raise InputError(f"cannot read parquet: {exc}", path=path) from exc
 
 
 _VALID = {  # task kind -> (test on the non-null values, what the format allows)

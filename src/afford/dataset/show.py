@@ -10,6 +10,7 @@ import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
 from afford._io import atomic_path
+from afford.dataset.reader import read_parquet_file
 
 
 def label_lines(row: pd.Series) -> list[str]:
@@ -62,7 +63,7 @@ def contact_sheet(
     path = root / "views.parquet"
     if not path.is_file():
         raise DataNotFoundError("no views.parquet here: not a dataset folder", path=root)
-    views = pd.read_parquet(path)
+    views = read_parquet_file(path)
     if split is not None:
         if "split" not in views.columns:
             raise InputError("no split column yet; run `afford split` first", path=path)

@@ -11,6 +11,7 @@ exist only as the explicitly named ``by="random"``, and still keep panoramas who
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -23,6 +24,7 @@ import shapely
 
 from afford._errors import DataNotFoundError, InputError
 from afford._io import atomic_path, write_json_atomic
+from afford.dataset.reader import read_parquet_file
 from afford.geo import LocalFrame
 
 SplitBy = Literal["longitude", "latitude", "block", "random"]
@@ -69,8 +71,11 @@ class SplitConfig:
             raise InputError(f"unknown split method {self.by!r}; use longitude, latitude, block or random")
         if not (0 <= self.test_fraction < 1 and 0 <= self.val_fraction < 1 and self.test_fraction + self.val_fraction < 1):
             raise InputError(f"fractions must be in [0, 1) and sum below 1, got test {self.test_fraction}, val {self.val_fraction}")
-        if self.buffer_m < 0 or self.block_m <= 0:
-            raise InputError("buffer_m must be >= 0 and block_m > 0")
+        if not (0 <= self.buffer_m < math.inf and 0 < self.block_m < math.inf):  # NaN fails too
+            raise InputError("buffer_m must be >= 0 and block_m > 0 (finite), got "
+                             f"{self.buffer_m:g} and {self.block_m:g}")
+        if self.seed < 0:  # numpy seeds are non-negative
+            raise InputError(f"seed must be a non-negative integer, got {self.seed}")
 
 
 def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitConfig()) -> np.ndarray:
@@ -209,7 +214,7 @@ def _read_panoramas(root: Path, *, need_split: bool = False) -> tuple[Path, pd.D
     path = root / "views.parquet"
     if not path.is_file():
         raise DataNotFoundError("no views.parquet here: not a dataset folder (afford build-dataset writes one)", path=root)
-    views = pd.read_parquet(path)
+    views = read_parquet_file(path)
     missing = [c for c in ("pano_id", "lat", "lon", *(("split",) if need_split else ())) if c not in views.columns]
     if missing:
         hint = "; run `afford split` on it first" if missing == ["split"] else ""
@@ -256,6 +261,16 @@ def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) 
     return _write_split(root, path, views, sides, asdict(config))
 
 
+def _read_split_config(path: Path) -> dict | None:
+    """The ``config`` of a ``split.json``; a corrupt one is an :class:`InputError` naming it."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))["config"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
+        why = f"{type(exc).__name__}: {exc}"
+        raise InputError(f"corrupt split.json ({why}); split that dataset again",
+                         path=path) from None
+
+
 def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffer_m: float = 30.0) -> dict[str, dict]:
     """Split ``DIR`` as the already split dataset ``reference_dir`` is (:func:`assign_splits_like`).
 
@@ -268,8 +283,8 @@ def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffe
         The reference has no ``split`` column, or no panorama of ``DIR`` ends up on the train side.
     """
     root, ref_root = Path(dataset_dir), Path(reference_dir)
-    if buffer_m < 0:
-        raise InputError(f"buffer_m must be >= 0, got {buffer_m:g}")
+    if not 0 <= buffer_m < math.inf:  # NaN fails too
+        raise InputError(f"buffer_m must be >= 0 (finite), got {buffer_m:g}")
     _, _, ref = _read_panoramas(ref_root, need_split=True)
     path, views, panos = _read_panoramas(root)
     ref_sides = ref["split"].astype(object).to_numpy()
@@ -279,6 +294,6 @@ def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffe
     sides = pd.Series(assign_splits_like(panos["lat"].to_numpy(), panos["lon"].to_numpy(), ref["lat"].to_numpy(),
                                          ref["lon"].to_numpy(), ref_sides, buffer_m), index=panos.index)  # fmt: skip
     ref_json = ref_root / "split.json"
-    ref_config = json.loads(ref_json.read_text())["config"] if ref_json.is_file() else None
+    ref_config = _read_split_config(ref_json) if ref_json.is_file() else None
     config = {"by": "like", "like": str(ref_root.resolve()), "buffer_m": buffer_m, "reference_config": ref_config}
     return _write_split(root, path, views, sides, config)

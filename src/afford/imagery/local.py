@@ -135,7 +135,8 @@ def read_panorama_image(path: str | Path) -> np.ndarray:
         raise InputError(f"cannot read panorama image: {exc.strerror or exc}", path=path) from None
     if data[:2] == b"\xff\xd8" and jpeg_end(data) is None:
         raise InputError("truncated JPEG (the data ends before its end-of-image marker)", path=path)
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    # OpenCV raises (not returns None) on an empty buffer: a 0-byte file is corrupt like any other
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
         raise InputError("not a decodable image (corrupt or unsupported format)", path=path)
     return check_equirect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), where=str(path))
