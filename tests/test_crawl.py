@@ -445,3 +445,33 @@ def test_iter_bfs_skips_what_does_not_resolve_but_follows_its_links():
 
     assert [q.pano_id for q in iter_bfs(resolve, ["g_0_0"])] == ["g_0_0", "g_1_0", "g_1_1"]
     assert [q.pano_id for q in iter_bfs(resolve, ["g_0_0"], max_panos=2)] == ["g_0_0", "g_1_0"]
+
+
+def test_iter_bfs_follows_an_id_the_service_changed_as_crawl_does(tmp_path: Path):
+    source = build_grid_source(rows=2, cols=3, missing=())
+    moved = source.panoramas["g_1_2"]
+    for pid, p in list(source.panoramas.items()):  # no link names g_1_2: only the old id "old" leads there
+        source.panoramas[pid] = Panorama(p.pano_id, p.lat, p.lon, p.heading_deg, p.source, p.load_image,
+                                         links=tuple(x for x in p.links if x.pano_id != "g_1_2"))
+    source.panoramas["old"] = moved  # the service answers the old id with the panorama under its new id
+    crawl(source, tmp_path, seeds=["g_0_0", "old"])
+    crawled = [pid for pid, _ in _state(tmp_path)[1]]
+    assert "g_1_2" in crawled
+    assert [p.pano_id for p in iter_bfs(source.resolve, ["g_0_0", "old"])] == crawled
+
+
+def test_a_crawl_of_a_local_gsv_folder_keeps_the_tilt_that_levels_its_crops(sf_panos: Path, tmp_path: Path):
+    from afford.imagery.crop import PanoTilt
+    from afford.imagery.local import LocalFolderSource
+
+    local = LocalFolderSource(sf_panos)
+    crawl(GraphSource.from_panoramas(local), tmp_path, seeds=["fpdQnH5Iw2qg3c1I3LFCfA"],
+          config=CrawlConfig(max_panos=3))
+    back = list(LocalFolderSource(tmp_path))
+    assert len(back) == 3
+    for pano in back:
+        tilt = PanoTilt.from_extra(pano.extra)
+        assert tilt is not None and tilt == PanoTilt.from_extra(local[pano.pano_id].extra)
+    # A panorama without a tilt leaves the cells empty, and an empty cell is no tilt.
+    crawl(build_grid_source(rows=1, cols=2), tmp_path / "grid", seeds=["g_0_0"])
+    assert all(PanoTilt.from_extra(p.extra) is None for p in LocalFolderSource(tmp_path / "grid"))

@@ -384,3 +384,37 @@ def test_a_thumbnail_url_that_is_gone_is_refreshed_and_a_missing_image_fails_alo
         report = crawl(ml, tmp_path, seeds=ml.seeder(), job={"j": 3}, config=CrawlConfig(follow_links=False))
     assert report.failed_by_reason == {"no_thumbnail": 1} and report.done == len(panos) - 1
     assert srv.count(f"/{panos[0]}") == 1 and (tmp_path / "panos" / f"{panos[0]}.jpg").is_file()
+
+
+def test_a_next_link_that_repeats_a_page_is_not_followed_again(srv, caplog):
+    items = _points(20)
+    FakeMapillary(srv, items)
+    calls = []
+
+    def looping(request) -> Response:  # every page says "next: the first page again"
+        calls.append(request)
+        if len(calls) > 20:  # stops the loop on code that follows it, so the test fails instead of hanging
+            return Response(200, b'{"data": []}', {"Content-Type": "application/json"})
+        bbox = request.param("bbox")
+        w, s, e, n = (float(v) for v in bbox.split(","))
+        page = [it for it in items if w <= it["computed_geometry"]["coordinates"][0] <= e
+                and s <= it["computed_geometry"]["coordinates"][1] <= n][:3]
+        body = {"data": page, "paging": {"next": f"{srv.url}/images?bbox={bbox}&limit=8&fields=id"}}
+        return Response(200, json.dumps(body).encode(), {"Content-Type": "application/json"})
+
+    srv.route("GET", "/images", looping)
+    with _source(srv) as ml, caplog.at_level(logging.WARNING):
+        images, full = ml.list_box(BOX)
+    assert len(calls) == 2 and len(images) == 6 and not full
+    assert "repeats a page already listed" in caplog.text
+
+
+def test_the_token_in_a_next_link_is_not_sent_in_the_url(srv):
+    items = _points(20)
+    FakeMapillary(srv, items, paging=True)
+    with _source(srv) as ml:
+        assert len(list(ml.iter_listing())) == 23
+    followed = [r for r in srv.log if r.path == "/images" and r.param("after")]
+    assert followed and all(r.param("fields") for r in followed)
+    for r in srv.log:  # the next links carry access_token=leaked: only the header may carry a token
+        assert "token" not in r.raw_query and r.headers.get("authorization") == f"OAuth {TOKEN}"

@@ -11,6 +11,10 @@ Every item is saved as ``DIR/panos/<id>.jpg`` (360 panoramas) or
     pano_id,image,lat,lon,heading_deg,capture_date,links,source
     abc,panos/abc.jpg,37.8,-122.4,261.07,2015-07,def@80.29@Green St;ghi@224.04@,gsv
 
+followed by the rig's ``pitch_deg, roll_deg`` and the GSV XML tilt
+``tilt_yaw_deg, tilt_pitch_deg`` (empty where unknown), so that a crawl of a
+local GSV folder keeps what levels its crops.
+
 State lives in ``DIR/crawl_state.sqlite``: one row per known id with its BFS
 level, discovery order, status (``pending``/``done``/``failed`` with a reason)
 and sidecar record. A failure for network reasons (``network: ...``, the
@@ -41,6 +45,7 @@ import csv
 import fcntl
 import json
 import logging
+import math
 import os
 import sqlite3
 import time
@@ -70,10 +75,12 @@ SUMMARY_FILE = "crawl.json"
 SIDECAR_FILE = "panoramas.csv"
 PERSPECTIVE_SIDECAR_FILE = "perspective.csv"
 SIDECAR_COLUMNS = ("pano_id", "image", "lat", "lon", "heading_deg", "capture_date", "links", "source",
-                   "pitch_deg", "roll_deg")
+                   "pitch_deg", "roll_deg", "tilt_yaw_deg", "tilt_pitch_deg")
 #: Street View's rig orientation (photometa tilt and roll, degrees), kept so that no metadata is lost;
 #: ``build-dataset`` does not level with them yet (their sign convention is unmeasured: docs/gsv-tilt.md).
 RIG_COLUMNS = ("pitch_deg", "roll_deg")
+#: The GSV XML tilt (``PanoTilt.from_extra``) of panoramas crawled from a local folder, which levels their crops.
+TILT_COLUMNS = ("tilt_yaw_deg", "tilt_pitch_deg")
 PANO_DIR = "panos"
 PERSPECTIVE_DIR = "perspective"
 _STATE_VERSION = 1
@@ -448,8 +455,19 @@ def sidecar_record(pano: Panorama, image: str) -> dict[str, Any]:
         "links": format_links(pano.links),
         "source": pano.source,
         "is_pano": bool(pano.extra.get("is_pano", True)),
-        **{k: float(pano.extra[k]) for k in RIG_COLUMNS if isinstance(pano.extra.get(k), (int, float))},
+        **{k: v for k in (*RIG_COLUMNS, *TILT_COLUMNS) if (v := _finite_float(pano.extra.get(k))) is not None},
     }
+
+
+def _finite_float(value: Any) -> float | None:
+    """``value`` as a finite float (a number, or a numeric string as a sidecar holds it), else ``None``."""
+    if isinstance(value, bool) or not isinstance(value, int | float | str):
+        return None
+    try:
+        x = float(value)
+    except ValueError:
+        return None
+    return x if math.isfinite(x) else None
 
 
 def write_sidecars(state: CrawlState) -> None:
@@ -468,6 +486,7 @@ def write_sidecars(state: CrawlState) -> None:
                     r["pano_id"], r["image"], f"{r['lat']:.8f}", f"{r['lon']:.8f}",
                     f"{r['heading_deg']:.2f}", r["capture_date"], r["links"], r.get("source", ""),
                     *(f"{r[k]:.3f}" if k in r else "" for k in RIG_COLUMNS),
+                    *(f"{r[k]:.6f}" if k in r else "" for k in TILT_COLUMNS),
                 ])
 
 
@@ -757,7 +776,9 @@ def iter_bfs(
     The same order as :func:`crawl`: first-in first-out by discovery, links in
     the order the service lists them, each id visited once; ids that do not
     resolve (``None``, :class:`ImageRejected`, or an unsafe id) are skipped but
-    their links, when known, are still followed. Stops after ``max_panos`` yielded panoramas.
+    their links, when known, are still followed. An id that the service answers
+    under another id is not yielded under the old one; the new id is queued
+    before its links, as :func:`crawl` does. Stops after ``max_panos`` yielded panoramas.
     """
     queue = deque(dict.fromkeys(seeds))
     seen = set(queue)
@@ -767,6 +788,8 @@ def iter_bfs(
         try:
             pano = resolve(item_id)
             links = pano.links if pano is not None else ()
+            if pano is not None and pano.pano_id != item_id:  # as crawl does: visit it under its own id
+                links = (PanoLink(pano.pano_id, 0.0), *links)
         except ImageRejected as exc:
             pano, links = None, exc.links
         except InputError as exc:  # an unsafe id named by a link

@@ -210,10 +210,11 @@ class PanoTilt:
         """The tilt recorded in a :class:`~afford.imagery.base.Panorama`'s ``extra``, or None.
 
         Reads Street View's ``tilt_yaw_deg`` / ``tilt_pitch_deg`` (as
-        :class:`~afford.imagery.local.LocalFolderSource` keeps them). Values that
-        are not numbers raise :class:`InputError`.
+        :class:`~afford.imagery.local.LocalFolderSource` keeps them, from GSV XML
+        or a crawl's sidecar). Missing or empty values (a sidecar cell left
+        blank) give ``None``; other values that are not numbers raise :class:`InputError`.
         """
-        if "tilt_yaw_deg" not in extra or "tilt_pitch_deg" not in extra:
+        if any(extra.get(k) is None or extra.get(k) == "" for k in ("tilt_yaw_deg", "tilt_pitch_deg")):
             return None
         try:
             yaw, pitch = float(extra["tilt_yaw_deg"]), float(extra["tilt_pitch_deg"])

@@ -41,7 +41,7 @@ from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 from typing import Any, NamedTuple
-from urllib.parse import urlencode, urlsplit
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import cv2
 import httpx
@@ -340,7 +340,9 @@ class MapillarySource:
         url: str | None = f"{self.base_url}/images?{urlencode(params)}"
         images: list[MapillaryImage] = []
         full = False
+        requested: set[str] = set()
         while url is not None:
+            requested.add(url)
             page = self._get_json(url)
             data = page.get("data")
             if not isinstance(data, list):
@@ -353,18 +355,30 @@ class MapillarySource:
                 except InputError as exc:
                     log.warning("Mapillary: skipping an image with an unsafe id: %s", exc)
             url = self._next_page(page)
+            if url is not None and url in requested:  # a cursor that loops would never end the listing
+                log.warning("Mapillary: the next page of %s repeats a page already listed; not following it",
+                            box.api_param())
+                url = None
             full = url is None and len(data) >= self.config.page_limit
         return images, full
 
     def _next_page(self, page: Mapping[str, Any]) -> str | None:
+        """The ``paging.next`` URL of a listing page, or ``None``.
+
+        A link to another host is not followed. An ``access_token`` in its query
+        (Graph API paging links may carry one) is dropped: the token travels only in the
+        ``Authorization`` header.
+        """
         paging = page.get("paging")
         nxt = paging.get("next") if isinstance(paging, Mapping) else None
         if not isinstance(nxt, str) or not nxt:
             return None
-        if urlsplit(nxt).netloc != urlsplit(self.base_url).netloc:
-            log.warning("Mapillary: not following a next page on another host (%s)", urlsplit(nxt).netloc)
+        parts = urlsplit(nxt)
+        if parts.netloc != urlsplit(self.base_url).netloc:
+            log.warning("Mapillary: not following a next page on another host (%s)", parts.netloc)
             return None
-        return nxt
+        query = [(k, v) for k, v in parse_qsl(parts.query, keep_blank_values=True) if k != "access_token"]
+        return urlunsplit(parts._replace(query=urlencode(query)))
 
     def iter_listing(self, *, skip: Callable[[str], bool] = lambda key: False,
                      done: Callable[[str, list[MapillaryImage]], None] | None = None) -> Iterator[MapillaryImage]:
