@@ -196,6 +196,17 @@ def test_two_way_lanes_leave_out_the_centre_turn_lane(tags, expected):
     assert osm_tags.lanes_by_direction(tags, 0) == expected
 
 
+def test_two_way_lanes_zero_in_one_direction_leaves_the_rest_to_the_other():
+    from afford.osm import tags as osm_tags
+
+    # README: with one of lanes:forward / lanes:backward, the other is lanes minus it (and minus
+    # lanes:both_ways); a tagged 0 is an unknown count for its own direction only.
+    zero = osm_tags.LANES_ZERO
+    assert osm_tags.lanes_by_direction({"lanes": "2", "lanes:forward": "0"}, 0) == (zero, 2)
+    centre = {"lanes": "3", "lanes:backward": "0", "lanes:both_ways": "1"}
+    assert osm_tags.lanes_by_direction(centre, 0) == (2, zero)
+
+
 def test_one_way_lanes_prefer_the_legal_direction_tag():
     from afford.osm import tags as osm_tags
 

@@ -112,7 +112,9 @@ def lanes_by_direction(tags: Mapping[str, str], oneway_dir: int) -> tuple[int, i
     fwd, bwd = parse_lanes(fwd_tag), parse_lanes(bwd_tag)
 
     def rest(known: int) -> int:
-        if known < 0:
+        if known == LANES_ZERO:  # a tagged 0: unknown for its direction, the rest is the other's
+            known = 0
+        elif known < 0:
             return known if known != LANES_UNTAGGED else total
         if total < 0:
             return total
