@@ -51,3 +51,49 @@ def test_demo_summary_flags_a_class_share_shift():
     console = Console(record=True, width=200)
     _print_summary({"tasks": {"num_lanes": {**res, "class_shift": 0.05}}}, console)
     assert "shift" not in console.export_text()
+
+
+def test_the_demo_report_records_every_option_it_was_run_with(tmp_path, monkeypatch):
+    # The report's "Reproduce with" line must give the same demo: markings, panoramas and training time
+    # included (`afford demo --markings eu --out demo-eu` is not `afford demo --out demo-eu`).
+    import types
+
+    import pandas as pd
+
+    import afford.dataset.builder
+    import afford.evaluate
+    import afford.osm
+    import afford.synth
+    import afford.train
+    from afford.cli._demo import run_demo
+
+    out = tmp_path / "demo eu"
+    (out / "dataset").mkdir(parents=True)
+    pd.DataFrame({"view_id": ["a"], "split": ["train"]}).to_parquet(out / "dataset" / "views.parquet")
+    seen = {}
+
+    def fake_evaluate(run_dir, data, *, out, config, command):
+        seen["command"] = command
+        out.mkdir(parents=True)
+        (out / "report.md").write_text("# report\n![x](figures/x.png)\n")
+        return {"tasks": {}}
+
+    class FakeSource:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def describe(self):
+            return {}
+
+        def __len__(self):
+            return 1
+
+    monkeypatch.setattr(afford.osm.RoadNetwork, "from_file", staticmethod(lambda path: None))
+    monkeypatch.setattr(afford.synth, "SynthSource", FakeSource)
+    monkeypatch.setattr(afford.dataset.builder, "build_dataset",
+                        lambda *a, **k: types.SimpleNamespace(views=1, panoramas=1))
+    monkeypatch.setattr(afford.train, "train", lambda *a, **k: None)
+    monkeypatch.setattr(afford.evaluate, "evaluate", fake_evaluate)
+    run_demo(out, quick=True, minutes=0.5, panoramas=40, markings="eu")
+    assert seen["command"] == f"afford demo --quick --out '{out}' --train-minutes 0.5 --panoramas 40 --markings eu"
+    assert (out / "report.md").read_text() == "# report\n![x](report/figures/x.png)\n"

@@ -451,3 +451,70 @@ def test_threshold_val_is_tuned_on_val_and_applied_to_test(tmp_path, run_dir, to
     assert main(["evaluate", str(run_dir), "--dataset", str(toy), "--out", str(tmp_path / "c"), "--threshold",
                  "often", "--no-figures"]) == 2
     assert "--threshold must be" in capsys.readouterr().err
+
+
+def test_an_out_that_cannot_be_a_folder_or_a_bad_cluster_fails_first_and_writes_nothing(tmp_path, run_dir, toy,
+                                                                                         capsys):
+    (tmp_path / "afile").write_text("x")
+    for out in (tmp_path / "afile", tmp_path / "afile" / "rep"):
+        with pytest.raises(InputError, match="--out"):
+            evaluate(run_dir, toy, out=out, config=FAST)
+        assert main(["evaluate", str(run_dir), "--dataset", str(toy), "--out", str(out), "--resamples", "1000"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("afford: error:") and "\n" not in err
+    assert (tmp_path / "afile").read_text() == "x"
+    views = pd.read_parquet(toy / "views.parquet")
+    no_pano = tmp_path / "no-pano"
+    no_pano.mkdir()
+    (no_pano / "images").symlink_to(toy / "images")
+    views.drop(columns="pano_id").to_parquet(no_pano / "views.parquet")
+    with pytest.raises(InputError, match="--cluster pano needs a 'pano_id' column"):
+        evaluate(run_dir, no_pano, out=tmp_path / "r", config=EvaluateConfig(n_resamples=1000, cluster="pano"))
+    assert not (tmp_path / "r").exists()  # refused before any prediction or output
+
+
+def test_a_dataset_without_pano_id_is_evaluated_by_view(tmp_path, run_dir, toy):
+    # pano_id is optional (views without it are resampled one by one): the training-overlap check too
+    views = pd.read_parquet(toy / "views.parquet")
+    no_pano = tmp_path / "no-pano"
+    no_pano.mkdir()
+    (no_pano / "images").symlink_to(toy / "images")
+    views.drop(columns="pano_id").to_parquet(no_pano / "views.parquet")
+    metrics = evaluate(run_dir, no_pano, out=tmp_path / "r", config=FAST)
+    assert metrics["bootstrap"] == "view"
+    assert metrics["training_overlap"][0]["n_evaluated_panoramas"] == len(_test_rows(toy))
+
+
+def test_compare_runs_says_when_rows_are_not_comparable_and_refuses_foreign_json(report, tmp_path, capsys):
+    out, metrics = report
+    other = {**metrics, "dataset": {**metrics["dataset"], "path": "elsewhere", "views_sha256": "f" * 64},
+             "config": {**metrics["config"], "confidence": 0.9}}
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "metrics.json").write_text(json.dumps(other))
+    same = compare_runs([out, out / "metrics.json"])
+    assert "Not comparable" not in same and "different levels" not in same and "the 95% CI" in same
+    table = compare_runs([out, tmp_path / "other"])
+    assert "**Not comparable across rows**" in table and "other on `elsewhere`" in table
+    assert "**CIs of different levels**: 95% for rep; 90% for other." in table
+    assert "each report's CI of model - baseline" in table
+    for name, text in (("list", "[]"), ("no-run", '{"tasks": {}}'), ("bad-task", json.dumps(
+            {**metrics, "tasks": {"heading_angle": {"primary_metric": "mae"}}}))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(text)
+        with pytest.raises(InputError, match="not a metrics.json written by `afford evaluate`"):
+            compare_runs([out, tmp_path / name])
+        assert main(["compare-runs", str(out), str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("afford: error:") and "\n" not in err
+
+
+def test_report_tables_name_the_confidence_level_used(report):
+    from afford.evaluate.report import render_report
+
+    _, metrics = report
+    text = render_report({**metrics, "config": {**metrics["config"], "confidence": 0.9}})
+    assert "95% CI" not in text
+    assert "| affordance | n | primary metric | model [90% CI] | baseline [90% CI] | beats baseline |" in text
+    assert "| metric | model [90% CI] | baseline [90% CI] | model - baseline [90% CI] | beats baseline |" in text
+    assert "- confidence intervals: 90% percentile bootstrap" in text
+    assert "97.5% percentile" in render_report({**metrics, "config": {**metrics["config"], "confidence": 0.975}})

@@ -69,3 +69,45 @@ def test_sources_follow_the_chain_and_say_what_they_cannot_find(tmp_path, monkey
         "run": str(tmp_path / "nowhere"), "dataset": "", "found": False}
     loop = _run(tmp_path / "runs" / "loop", real, init_from=str(tmp_path / "runs" / "loop"))  # ends, no hang
     assert len(training_sources(json.loads((loop / "config.json").read_text()), loop)) == 1
+
+
+def test_views_without_pano_id_or_positions_are_checked_per_view_or_said_unchecked(tmp_path):
+    # pano_id, lat and lon are optional in views.parquet: a dataset without pano_id is checked view by
+    # view; one without positions cannot be checked, and the warning says so instead of a crash.
+    train = _dataset(tmp_path / "train", np.arange(0, 100, 10.0), "train")
+    run = _run(tmp_path / "run", train)
+    config = json.loads((run / "config.json").read_text())
+    near = pd.read_parquet(_dataset(tmp_path / "near", np.arange(5, 50, 10.0), "test") / "views.parquet")
+    (row,) = training_overlap(config, run, near.drop(columns="pano_id"))
+    assert (row["n_evaluated_panoramas"], row["n_near_training"]) == (5, 5)
+    (row,) = training_overlap(config, run, near.drop(columns=["lat", "lon"]))
+    assert row["n_near_training"] is None and row["n_evaluated_panoramas"] == 5
+    (warning,) = overlap_warnings([row])
+    assert "not checked" in warning and "lat/lon" in warning
+    views = pd.read_parquet(train / "views.parquet")
+    views.drop(columns="pano_id").to_parquet(train / "views.parquet")  # training views without pano_id
+    (row,) = training_overlap(config, run, near)
+    assert (row["n_training_panoramas"], row["n_near_training"]) == (10, 5)
+    views.drop(columns=["lat", "lon"]).to_parquet(train / "views.parquet")  # nor positions: unchecked, not 0
+    (row,) = training_overlap(config, run, near)
+    assert row["n_near_training"] is None and row["n_training_panoramas"] is None
+
+
+def test_a_training_dataset_resplit_since_training_is_flagged(tmp_path):
+    # The overlap reads the training dataset's CURRENT train split: after a re-split (afford split
+    # --like ...) that is not what the run trained on, and the report must say so.
+    from afford.dataset.reader import views_hash
+
+    east = np.arange(0, 200, 10.0)
+    train = _dataset(tmp_path / "train", east, ["train"] * 10 + ["test"] * 10)
+    run = _run(tmp_path / "run", train)
+    config = {**json.loads((run / "config.json").read_text()), "dataset_hash": views_hash(train)}
+    test = pd.read_parquet(train / "views.parquet").query("split == 'test'")
+    (row,) = training_overlap(config, run, test)
+    assert row["changed_since_training"] is False
+    views = pd.read_parquet(train / "views.parquet")
+    views.assign(split="test").to_parquet(train / "views.parquet")  # re-split after training
+    (row,) = training_overlap(config, run, test)
+    assert row["changed_since_training"] is True and row["n_near_training"] == 0
+    (warning,) = overlap_warnings([row])
+    assert f"dataset {train} changed since run {run} trained on it" in warning

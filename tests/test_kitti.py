@@ -184,3 +184,13 @@ def test_cli_kitti_heading_end_to_end_with_a_trained_run(tmp_path, capsys):
     (tmp_path / "afile").write_text("x")
     assert main(["kitti-heading", str(run), str(drive), "--out", str(tmp_path / "afile")]) == 2
     assert "--out names a file, not a folder" in capsys.readouterr().err
+
+
+def test_an_out_below_a_file_is_refused_before_any_work(tmp_path):
+    from afford.evaluate.kitti import check_out_dir
+
+    (tmp_path / "afile").write_text("x")
+    for out in (tmp_path / "afile", tmp_path / "afile" / "study"):
+        with pytest.raises(InputError, match="--out"):
+            check_out_dir(out)
+    assert check_out_dir(tmp_path / "new" / "study") == tmp_path / "new" / "study"

@@ -41,6 +41,7 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from afford._errors import InputError
+    from afford._io import atomic_open
     from afford.dataset.builder import BuildConfig, build_dataset
     from afford.dataset.split import SplitConfig, split_dataset
     from afford.evaluate import EvaluateConfig, evaluate
@@ -100,14 +101,29 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     # 5. evaluate on the held-out blocks, beside the trivial baselines, and write the report.
     ecfg = EvaluateConfig(split="test", n_resamples=1000 if quick else 2000)
     metrics = evaluate(run_dir, data, out=out / "report", config=ecfg,
-                       command=f"afford demo{' --quick' if quick else ''} --out {out}")
+                       command=demo_command(out, quick=quick, minutes=minutes, panoramas=panoramas, markings=markings))
     report = out / "report.md"
-    report.write_text((out / "report" / "report.md").read_text(encoding="utf-8").replace("](figures/", "](report/figures/"),
-                      encoding="utf-8")
+    with atomic_open(report, "w", encoding="utf-8") as f:
+        f.write((out / "report" / "report.md").read_text(encoding="utf-8").replace("](figures/", "](report/figures/"))
     _print_summary(metrics, console)
     console.print(f"report: {report} (figures in {out / 'report' / 'figures'}); "
                   f"total {time.perf_counter() - t0:.0f} s", soft_wrap=True)
     return metrics
+
+
+def demo_command(out: Path, *, quick: bool = False, minutes: float | None = None, panoramas: int | None = None,
+                 markings: str = "fi") -> str:
+    """The ``afford demo`` command line that reproduces a demo, every option given spelled out."""
+    import shlex
+
+    parts = ["afford", "demo", *(["--quick"] if quick else []), "--out", str(out)]
+    if minutes is not None:
+        parts += ["--train-minutes", repr(float(minutes))]
+    if panoramas is not None:
+        parts += ["--panoramas", str(panoramas)]
+    if markings != "fi":
+        parts += ["--markings", markings]
+    return shlex.join(parts)
 
 
 def _print_summary(metrics: dict, console) -> None:

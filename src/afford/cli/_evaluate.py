@@ -117,7 +117,7 @@ def register(app: typer.Typer) -> None:
     def compare_runs_cmd(
         reports: list[Path] = typer.Argument(..., help="Report folders written by afford evaluate."),
     ) -> None:
-        """Print a markdown table: one row per report, one column per affordance (primary metric, 95% CI)."""
+        """Print a markdown table: one row per report, one column per affordance (primary metric, its CI)."""
         from afford.evaluate.report import compare_runs
 
         typer.echo(compare_runs(reports))

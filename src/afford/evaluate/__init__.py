@@ -545,12 +545,13 @@ def evaluate(
     """
     from afford import __version__
     from afford.dataset.reader import images_fingerprint, read_views, views_hash
+    from afford.evaluate.kitti import check_out_dir
     from afford.evaluate.overlap import training_overlap
     from afford.train import load_run
 
     loaded = run if hasattr(run, "predict") else None
     run_dir = Path(loaded.path) if loaded is not None else Path(run)
-    dataset, out = Path(dataset), Path(out)
+    dataset, out = Path(dataset), check_out_dir(out)  # a file there fails now, not after the predictions
     if not run_dir.is_dir():
         raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run_dir)
     views = read_views(dataset)
@@ -558,6 +559,8 @@ def evaluate(
     rows = split_rows[split_rows["status"] == "ok"].reset_index(drop=True)  # only these have labels (and images)
     if rows.empty:
         raise DataNotFoundError(f"split {config.split!r} has no labelled (status ok) views", path=dataset)
+    if config.cluster == "pano" and "pano_id" not in rows.columns:  # before any prediction or output
+        raise InputError("--cluster pano needs a 'pano_id' column", path=dataset)
     base_src = Path(baseline_dataset) if baseline_dataset is not None else dataset
     base_views = views if baseline_dataset is None else read_views(base_src)
     train = base_views[base_views["split"] == "train"] if "split" in base_views.columns else base_views.iloc[:0]
@@ -589,8 +592,6 @@ def evaluate(
         threshold_note = f"fixed at {float(config.threshold):g}"
 
     groups_all = rows["pano_id"].astype(str).to_numpy() if "pano_id" in rows.columns else None
-    if config.cluster == "pano" and groups_all is None:
-        raise InputError("--cluster pano needs a 'pano_id' column", path=dataset)
     use_groups = groups_all if config.cluster != "none" else None
     fig_dir = out / "figures"
     results: dict[str, Any] = {}

@@ -368,10 +368,16 @@ def kitti_heading_study(run: Any, drive: KittiDrive, *, config: KittiHeadingConf
 
 
 def check_out_dir(out: str | Path) -> Path:
-    """``out`` as a Path, or :class:`InputError` when it names a file (checked before any work, too)."""
+    """``out`` as a Path, or :class:`InputError` when it, or the nearest existing folder above it, is a
+    file (so it cannot become a folder); cheap, so callers check before any work."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError("--out names a file, not a folder", path=out)
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise InputError(f"--out cannot be created below {parent}: it is a file, not a folder", path=out)
+            break
     return out
 
 

@@ -20,6 +20,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import shapely
 
+from afford.dataset.reader import views_hash
 from afford.geo import LocalFrame
 
 OVERLAP_RADIUS_M = 30.0  # the split's default buffer: closer than this, two cameras see the same street
@@ -43,7 +44,9 @@ def _resolve_init(init_from: str, run_dir: Path) -> Path | None:
 def training_sources(run_config: dict[str, Any], run_dir: str | Path) -> list[dict[str, Any]]:
     """Every (run, dataset) whose training split shaped this run's weights, the run itself first.
 
-    Each entry: ``{"run": folder, "dataset": path or "", "found": whether its views.parquet is there}``;
+    Each entry: ``{"run": folder, "dataset": path or "", "found": whether its views.parquet is there,
+    "changed_since_training": whether that views.parquet differs from the one the run recorded
+    (``dataset_hash``: re-split or rebuilt since, so its train split may not be the one trained on)}``;
     an ``init_from`` that cannot be found ends the chain with ``{"run": init_from, "found": False}``.
     """
     out: list[dict[str, Any]] = []
@@ -51,7 +54,10 @@ def training_sources(run_config: dict[str, Any], run_dir: str | Path) -> list[di
     config, folder = dict(run_config), Path(run_dir)
     for _ in range(_MAX_CHAIN):
         dataset = str(config.get("dataset") or "")
-        out.append({"run": str(folder), "dataset": dataset, "found": bool(dataset) and (Path(dataset) / "views.parquet").is_file()})
+        found = bool(dataset) and (Path(dataset) / "views.parquet").is_file()
+        recorded = str(config.get("dataset_hash") or "")
+        out.append({"run": str(folder), "dataset": dataset, "found": found,
+                    "changed_since_training": bool(found and recorded and views_hash(dataset) != recorded)})
         seen.add(str(folder.resolve()))
         init = str(config.get("init_from") or "")
         if not init:
@@ -71,8 +77,12 @@ def training_sources(run_config: dict[str, Any], run_dir: str | Path) -> list[di
     return out
 
 
-def _panoramas(views: pd.DataFrame) -> pd.DataFrame:
-    return views.groupby("pano_id", sort=False)[["lat", "lon"]].first()
+def _panoramas(views: pd.DataFrame) -> pd.DataFrame | None:
+    """One position per panorama (per view where there is no ``pano_id``); ``None`` without ``lat``/``lon``."""
+    if not {"lat", "lon"} <= set(views.columns):
+        return None
+    key = "pano_id" if "pano_id" in views.columns else "view_id"
+    return views.dropna(subset=["lat", "lon"]).groupby(key, sort=False)[["lat", "lon"]].first()
 
 
 def training_overlap(run_config: dict[str, Any], run_dir: str | Path, evaluated: pd.DataFrame,
@@ -91,23 +101,28 @@ def training_overlap(run_config: dict[str, Any], run_dir: str | Path, evaluated:
     Returns
     -------
     list of dict
-        ``{"run", "dataset", "found", "radius_m", "n_evaluated_panoramas", "n_near_training",
-        "n_training_panoramas"}`` per source; the counts are ``None`` where the dataset is not found.
+        ``{"run", "dataset", "found", "changed_since_training", "radius_m", "n_evaluated_panoramas",
+        "n_near_training", "n_training_panoramas"}`` per source; the counts are ``None`` where the
+        dataset is not found or either side has no ``lat``/``lon`` (views without ``pano_id`` count
+        one panorama each).
     """
     ev = _panoramas(evaluated)
+    key = "pano_id" if "pano_id" in evaluated.columns else "view_id"
     out = []
     for src in training_sources(run_config, run_dir):
-        row = {**src, "radius_m": float(radius_m), "n_evaluated_panoramas": int(len(ev)),
+        row = {**src, "radius_m": float(radius_m), "n_evaluated_panoramas": int(evaluated[key].nunique()),
                "n_near_training": None, "n_training_panoramas": None}  # fmt: skip
-        if src["found"]:
+        if src["found"] and ev is not None:
             path = Path(src["dataset"]) / "views.parquet"
-            columns = [c for c in ("pano_id", "lat", "lon", "split") if c in pq.read_schema(path).names]
+            names = pq.read_schema(path).names
+            columns = [c for c in ("view_id", "pano_id", "lat", "lon", "split") if c in names]
             views = pd.read_parquet(path, columns=columns)  # positions only: a country's views.parquet is large
             if "split" in views.columns:
                 views = views[views["split"] == "train"]
-            tr = _panoramas(views) if len(columns) >= 3 else pd.DataFrame()
-            row["n_training_panoramas"] = int(len(tr))
-            row["n_near_training"] = _n_near(ev, tr, radius_m)
+            tr = _panoramas(views)
+            if tr is not None:  # else not checked (no positions): the counts stay None and a warning says so
+                row["n_training_panoramas"] = int(len(tr))
+                row["n_near_training"] = _n_near(ev, tr, radius_m)
         out.append(row)
     return out
 
@@ -137,4 +152,11 @@ def overlap_warnings(overlap: list[dict[str, Any]]) -> list[str]:
         elif not o["found"]:
             what = f"dataset {o['dataset']}" if o["dataset"] else "its config"
             lines.append(f"training data of run {o['run']} not found ({what}): overlap with the evaluated places not checked")
+        elif o["n_near_training"] is None:
+            lines.append(f"overlap of the evaluated places with the training data of run {o['run']} ({o['dataset']}) "
+                         "not checked: the evaluated or the training views have no lat/lon")
+        if o.get("changed_since_training"):
+            lines.append(f"dataset {o['dataset']} changed since run {o['run']} trained on it (its views.parquet hash "
+                         "differs from the run's dataset_hash): the overlap is counted on its current train split, "
+                         "which may not be the one the run trained on")
     return lines

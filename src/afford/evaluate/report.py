@@ -47,6 +47,11 @@ def fmt_ci(entry: dict[str, Any], metric: str) -> str:
     return v if ci is None else f"{v} [{fmt_value(ci[0], metric)}, {fmt_value(ci[1], metric)}]"
 
 
+def ci_level(metrics: dict[str, Any]) -> str:
+    """The two-sided level of a report's confidence intervals as a table header says it (``95%``)."""
+    return f"{100 * float(metrics.get('config', {}).get('confidence', 0.95)):g}%"
+
+
 def _metric_label(metric: str) -> str:
     info = METRICS[metric]
     arrow = "higher is better" if info.higher_is_better else "lower is better"
@@ -61,7 +66,7 @@ def _verdict(m: dict[str, Any]) -> str:
     return "no (worse)" if m.get("worse_than_baseline") else "no"
 
 
-def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[str]:
+def _task_section(res: dict[str, Any], figures: dict[str, list[str]], level: str = "95%") -> list[str]:
     task = res["task"]
     info = BY_NAME[task]
     lines = [f"## {task} ({info.abbrev})", ""]
@@ -102,7 +107,7 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
     lines += _spread_lines(res)
     lines += [
         "",
-        "| metric | model [95% CI] | baseline [95% CI] | model - baseline [95% CI] | beats baseline |",
+        f"| metric | model [{level} CI] | baseline [{level} CI] | model - baseline [{level} CI] | beats baseline |",
         "|---|---|---|---|---|",
     ]
     for name, m in res["metrics"].items():
@@ -122,7 +127,8 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]]) -> list[st
     if "human" in res:
         h = res["human"]
         lines += ["", f"Human answers on {h['n']} of these views (same rows for all three):", ""]
-        lines += ["| metric | human [95% CI] | model [95% CI] | baseline | human - model [95% CI] |", "|---|---|---|---|---|"]
+        lines += [f"| metric | human [{level} CI] | model [{level} CI] | baseline | human - model [{level} CI] |",
+                  "|---|---|---|---|---|"]
         for name, m in h["metrics"].items():
             lines.append(
                 f"| {_metric_label(name)} | {fmt_ci(m['human'], name)} | {fmt_ci(m['model'], name)} "
@@ -168,6 +174,7 @@ def _thresholds_text(metrics: dict, boot: dict) -> str:
 def render_report(metrics: dict[str, Any]) -> str:
     """The whole ``report.md`` for one evaluation (``metrics`` as written to ``metrics.json``)."""
     run, ds, boot = metrics["run"], metrics["dataset"], metrics["config"]
+    level = ci_level(metrics)
     cluster = {
         "pano": "by panorama (cluster bootstrap: every view of a drawn panorama comes along, because views "
         "cropped from one panorama are correlated; this is the default when the dataset has `pano_id`)",
@@ -191,7 +198,7 @@ def render_report(metrics: dict[str, Any]) -> str:
         f"`{metrics['split']}`" + (f", {ds['n_split_labelled']} of them labelled" if "n_split_labelled" in ds else "")
         + (f" (from {ds['n_panoramas']} panoramas)" if ds.get("n_panoramas") else ""),
         f"- baselines fitted on the train split of `{metrics['baseline_dataset']}` ({metrics['n_baseline_train']} views)",
-        f"- confidence intervals: {boot['confidence']:.0%} percentile bootstrap, {boot['n_resamples']} resamples, "
+        f"- confidence intervals: {level} percentile bootstrap, {boot['n_resamples']} resamples, "
         f"seed {boot['seed']}, resampled {cluster}; the difference model - baseline is paired (same resampled "
         "rows); *beats baseline* means that interval excludes 0 on the model's side",
         "- binary affordances: predicted class 1 when the probability >= the threshold, "
@@ -205,7 +212,8 @@ def render_report(metrics: dict[str, Any]) -> str:
         lines += ["> The run was trained on this same dataset (its views.parquet hash matches).", ""]
     for warning in overlap_warnings(metrics.get("training_overlap", [])):
         lines += [f"> **Training overlap**: {warning}.", ""]
-    lines += ["## Summary", "", "| affordance | n | primary metric | model [95% CI] | baseline [95% CI] | beats baseline |",
+    lines += ["## Summary", "",
+              f"| affordance | n | primary metric | model [{level} CI] | baseline [{level} CI] | beats baseline |",
               "|---|---|---|---|---|---|"]
     for task in TASK_NAMES:
         res = metrics["tasks"].get(task)
@@ -230,7 +238,7 @@ def render_report(metrics: dict[str, Any]) -> str:
     lines.append("")
     for task in TASK_NAMES:
         if task in metrics["tasks"]:
-            lines += _task_section(metrics["tasks"][task], figures)
+            lines += _task_section(metrics["tasks"][task], figures, level)
     lines += [
         "## Published numbers, for context only",
         "",
@@ -254,17 +262,43 @@ def _load_metrics(path: Path) -> dict[str, Any]:
     if not file.is_file():
         raise DataNotFoundError("no metrics.json here (run `afford evaluate` first)", path=path)
     try:
-        return json.loads(file.read_text(encoding="utf-8"))
+        metrics = json.loads(file.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise InputError(f"not valid JSON ({exc.msg})", path=file, line=exc.lineno) from None
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path=file) from None
+    if not _is_report(metrics):
+        raise InputError("not a metrics.json written by `afford evaluate` (keys missing)", path=file)
+    return metrics
+
+
+def _is_report(m: Any) -> bool:
+    """Whether ``m`` holds every key :func:`compare_runs` reads."""
+    if not (isinstance(m, dict) and isinstance(m.get("tasks"), dict) and isinstance(m.get("run"), dict)
+            and isinstance(m["run"].get("config"), dict) and isinstance(m["run"].get("path"), str)
+            and isinstance(m.get("split"), str)):
+        return False
+    for res in m["tasks"].values():
+        if not isinstance(res, dict):
+            return False
+        if "skipped" in res or "unscoreable" in res:
+            continue
+        metric = res.get("primary_metric")
+        entry = res.get("metrics", {}).get(metric) if isinstance(res.get("metrics"), dict) else None
+        if not (metric in METRICS and isinstance(entry, dict) and isinstance(entry.get("model"), dict)
+                and "value" in entry["model"] and "beats_baseline" in entry):
+            return False
+    return True
 
 
 def compare_runs(reports: list[Path]) -> str:
     """A markdown table, one row per evaluation report and one column per affordance.
 
     Each cell is the model's primary metric (HA/ID/NL MAE, balanced accuracy for
-    binary affordances) with its 95% CI, and a check mark where the model beats
+    binary affordances) with its CI, and a check mark where the model beats
     its baseline. ``reports`` are report folders or their ``metrics.json`` files.
+    Reports evaluated on different datasets (or splits), or with CIs of different
+    levels, get a note saying so under the table: their rows are not comparable.
     """
     loaded = [(Path(p), _load_metrics(Path(p))) for p in reports]
     if not loaded:
@@ -275,6 +309,8 @@ def compare_runs(reports: list[Path]) -> str:
         for t in tasks
     ) + " |"
     lines = [head, "|---" * (len(tasks) + 4) + "|"]
+    evaluated_on: dict[tuple[str, str], list[str]] = {}
+    levels: dict[str, list[str]] = {}
     for path, m in loaded:
         cells = []
         for t in tasks:
@@ -292,7 +328,18 @@ def compare_runs(reports: list[Path]) -> str:
         report = (path if path.is_dir() else path.parent).name
         run = Path(m["run"]["path"]).name
         lines.append(f"| {report} | {run} | {m['run']['config'].get('model', '?')} | {m['split']} | " + " | ".join(cells) + " |")
-    lines += ["", "✓: the 95% CI of model - baseline excludes 0 on the model's side (see each report); "
+        ds = m.get("dataset") if isinstance(m.get("dataset"), dict) else {}
+        where = f"`{ds.get('path', '?')}` (views.parquet {str(ds.get('views_sha256', '?'))[:12]}), split {m['split']}"
+        evaluated_on.setdefault((str(ds.get("views_sha256", ds.get("path", "?"))), m["split"]), [where]).append(report)
+        levels.setdefault(ci_level(m), []).append(report)
+    which_ci = f"the {next(iter(levels))} CI" if len(levels) == 1 else "each report's CI"
+    lines += ["", f"✓: {which_ci} of model - baseline excludes 0 on the model's side (see each report); "
               "n/a (one class): every evaluated view has the same label, so the split cannot score that task; "
               "(collapsed): the model gives (almost) one answer to every view."]
+    if len(evaluated_on) > 1:
+        lines += ["", "**Not comparable across rows**: these reports were evaluated on different views: "
+                  + "; ".join(f"{', '.join(names)} on {where}" for where, *names in evaluated_on.values()) + "."]
+    if len(levels) > 1:
+        lines += ["", "**CIs of different levels**: "
+                  + "; ".join(f"{lv} for {', '.join(names)}" for lv, names in levels.items()) + "."]
     return "\n".join(lines)
