@@ -518,3 +518,20 @@ def test_report_tables_name_the_confidence_level_used(report):
     assert "| metric | model [90% CI] | baseline [90% CI] | model - baseline [90% CI] | beats baseline |" in text
     assert "- confidence intervals: 90% percentile bootstrap" in text
     assert "97.5% percentile" in render_report({**metrics, "config": {**metrics["config"], "confidence": 0.975}})
+
+
+def test_the_console_gives_no_verdict_where_the_report_has_no_interval(tmp_path, run_dir, toy, capsys):
+    # every test view in one panorama: no clustered interval, so report.md says "too few to judge";
+    # the console said "does NOT beat baseline" for the same task
+    views = pd.read_parquet(toy / "views.parquet")
+    views.loc[views["split"] == "test", "pano_id"] = "one-pano"
+    one = tmp_path / "one-pano"
+    one.mkdir()
+    (one / "images").symlink_to(toy / "images")
+    views.to_parquet(one / "views.parquet")
+    argv = ["evaluate", str(run_dir), "--dataset", str(one), "--baseline-dataset", str(toy),
+            "--out", str(tmp_path / "rep"), "--resamples", "1000", "--no-figures"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "heading_angle: mae_deg model" in err and "too few to judge" in err
+    assert "does NOT beat" not in err and "beats baseline" not in err

@@ -51,7 +51,10 @@ def register(app: typer.Typer) -> None:
                 continue
             p = res["primary_metric"]
             m = res["metrics"][p]
-            verdict = "beats baseline" if m["beats_baseline"] else "does NOT beat baseline"
+            if m["difference"]["ci"] is None:  # as report.md: no interval, no verdict
+                verdict = f"too few to judge: {res['no_interval']}" if "no_interval" in res else "undefined"
+            else:
+                verdict = "beats baseline" if m["beats_baseline"] else "does NOT beat baseline"
             if predictions_collapsed(res):
                 verdict += "; predictions collapsed to one answer"
             console.print(f"{task}: {p} model {m['model']['value']:.4g} vs baseline {m['baseline']['value']:.4g} "
