@@ -142,6 +142,19 @@ def test_study_says_why_it_does_not_score_a_drive_that_barely_turns(tmp_path):
     assert "turns by 0.50 deg" in summary["tracking_note"] and "min_turn_deg 5" in summary["tracking_note"]
 
 
+def test_undefined_tracking_numbers_are_null_and_the_study_is_still_written(tmp_path):
+    # a constant prediction (no correlation) crashed study.md; a straight drive scored with
+    # --min-turn-deg 0 (no slope) wrote NaN, which strict JSON readers refuse
+    turning = read_kitti_drive(make_drive(tmp_path / "turn", n=20, bearing_rate_deg_s=4.0))
+    frames, summary = kitti_heading_study(FakeRun(np.full(20, 3.0)), turning)
+    assert "| undefined |" in (write_study(frames, summary, tmp_path / "flat") / "study.md").read_text()
+    straight = read_kitti_drive(make_drive(tmp_path / "straight", n=20, bearing_rate_deg_s=0.0))
+    frames, summary = kitti_heading_study(FakeRun(np.arange(20.0)), straight, config=KittiHeadingConfig(min_turn_deg=0.0))
+    assert summary["tracking"]["slope"] is None and summary["tracking"]["pearson_r"] is None
+    out = write_study(frames, summary, tmp_path / "straight-study")
+    json.loads((out / "study.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in study.json"))
+
+
 def test_bad_kitti_input_gives_one_clear_error(tmp_path):
     drive = make_drive(tmp_path)
     with pytest.raises(InputError, match="predicts num_lanes, not heading_angle"):

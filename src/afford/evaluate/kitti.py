@@ -268,12 +268,13 @@ def kitti_to_view(image_hwc: np.ndarray, intrinsics: np.ndarray, *, size_px: int
     return view, float(seen.mean())
 
 
-def _tracking(pred_change: np.ndarray, car_change: np.ndarray) -> dict[str, float]:
-    slope, _ = np.polyfit(car_change, pred_change, 1)
-    flat = np.ptp(pred_change) == 0.0  # a constant prediction has no correlation (None, not NaN, in JSON)
+def _tracking(pred_change: np.ndarray, car_change: np.ndarray) -> dict[str, float | None]:
+    # A constant prediction has no correlation, a car that does not turn neither, nor a slope:
+    # None, not NaN, in JSON (``--min-turn-deg 0`` lets a straight drive be scored)
+    car_flat, pred_flat = np.ptp(car_change) == 0.0, np.ptp(pred_change) == 0.0
     return {
-        "pearson_r": None if flat else float(np.corrcoef(car_change, pred_change)[0, 1]),
-        "slope": float(slope),
+        "pearson_r": None if car_flat or pred_flat else float(np.corrcoef(car_change, pred_change)[0, 1]),
+        "slope": None if car_flat else float(np.polyfit(car_change, pred_change, 1)[0]),
         "rmse_deg": float(np.sqrt(np.mean((pred_change - car_change) ** 2))),
     }
 
@@ -403,8 +404,9 @@ def write_study(frames: pd.DataFrame, summary: dict[str, Any], out: str | Path) 
         f"| predicted heading angle, mean absolute (vs 0) | {summary['pred_mean_abs_deg']:.2f} deg |",
     ]
     if tr is not None:
-        lines += [f"| tracking: Pearson r (predicted vs car change) | {tr['pearson_r']:.3f} |",
-                  f"| tracking: slope (1 = turns with the car) | {tr['slope']:.3f} |",
+        fmt = lambda v: "undefined" if v is None else f"{v:.3f}"  # noqa: E731
+        lines += [f"| tracking: Pearson r (predicted vs car change) | {fmt(tr['pearson_r'])} |",
+                  f"| tracking: slope (1 = turns with the car) | {fmt(tr['slope'])} |",
                   f"| tracking: RMSE of the change | {tr['rmse_deg']:.2f} deg |",
                   f"| rate: RMSE predicted vs yaw rate | {tr['rate_rmse_deg_s']:.2f} deg/s |"]
     lines += ["", f"Assumptions: {summary['assumptions']}.", ""]
