@@ -360,6 +360,9 @@ def test_single_task_runs_one_model_per_task(small, tmp_path):
     pred = run.predict(np.zeros((2, 3, 32, 32), np.uint8))
     assert set(pred) == {"heading_angle", "wrong_way"}
     assert load_run(out / "wrong_way").tasks == ("wrong_way",)
+    (out / "wrong_way" / "best.pt").unlink()  # as when a kill ends the second task before its first checkpoint
+    (out / "wrong_way" / "last.pt").unlink(missing_ok=True)
+    assert load_run(out).tasks == ("heading_angle",)
     shutil.rmtree(out / "wrong_way")  # as when Ctrl-C ends the run before the second task starts
     assert load_run(out).tasks == ("heading_angle",)
     shutil.rmtree(out / "heading_angle")

@@ -179,13 +179,15 @@ def load_run(run_dir: str | Path, which: str = "best") -> Run:
     config = TrainConfig.load(root / "config.json")
     if config.single_task and len(config.tasks) > 1:
         # A run's deadline (--max-minutes) can end before the later tasks start: load those that did.
-        started = [t for t in config.tasks if (root / t / "config.json").is_file()]
+        # A sub-run killed before its first checkpoint has a config.json and no checkpoint: skip it too.
+        started = [t for t in config.tasks if (root / t / f"{which}.pt").is_file()]
         if not started:
-            raise DataNotFoundError(f"no sub-run of {', '.join(config.tasks)} was started here", path=root)
+            raise DataNotFoundError(f"no sub-run of {', '.join(config.tasks)} has a {which}.pt here", path=root)
         missing = [t for t in config.tasks if t not in started]
         if missing:
-            log.warning("%s: %s never started (the run's time limit ended first); loading %s", root,
-                        ", ".join(missing), ", ".join(started))
+            log.warning("%s: %s has no %s.pt (never started: the run's time limit ended first, or "
+                        "stopped before its first checkpoint); loading %s", root, ", ".join(missing),
+                        which, ", ".join(started))
         members = {t: load_run(root / t, which) for t in started}
         ensemble = TaskEnsemble({t: r.model for t, r in members.items()}).eval()
         return Run(ensemble, config, tuple(started), root, min(r.epoch for r in members.values()),
