@@ -55,7 +55,8 @@ PLAN = {
     "paper": {"full": (8, 3, 3), "quick": (2, 1, 1)},
 }
 # alternating eager / fast rounds: afford-net (the speed-up target) gets the most; one round of the big
-# two was noise-dominated (seff-alexnet read 0.91x in one run, 1.15x as the median of three rounds)
+# two was noise-dominated (seff-alexnet read 0.91x in one `ONLY=train` run, 1.03x as the median of three
+# rounds in a full `make bench`)
 ROUNDS = {"full": {"afford-net": 5, "seff-alexnet": 3, "paper": 3}, "quick": {}}
 QUICK_SKIP_ONNX = {"paper"}  # exporting 214 M parameters alone takes longer than a quick run may
 

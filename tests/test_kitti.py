@@ -200,7 +200,7 @@ def test_cli_kitti_heading_end_to_end_with_a_trained_run(tmp_path, capsys):
 
 
 def test_an_out_below_a_file_is_refused_before_any_work(tmp_path):
-    from afford.evaluate.kitti import check_out_dir
+    from afford._io import check_out_dir
 
     (tmp_path / "afile").write_text("x")
     for out in (tmp_path / "afile", tmp_path / "afile" / "study"):

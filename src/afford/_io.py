@@ -14,6 +14,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from afford._errors import InputError
+
 
 def _file_mode() -> int:
     """What ``open()`` would give a new file under the process's umask (``mkstemp`` gives 0600)."""
@@ -76,3 +78,22 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
     with atomic_open(path, "w", encoding="utf-8") as f:
         json.dump(obj, f, indent=2, sort_keys=True, default=str)
         f.write("\n")
+
+
+def file_above(path: str | Path) -> Path | None:
+    """The nearest existing path above ``path`` when it is a file (nothing can be created below it), else None."""
+    for parent in Path(path).parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
+def check_out_dir(out: str | Path) -> Path:
+    """``out`` as a Path, or :class:`InputError` when it, or the nearest existing path above it, is a
+    file (so it cannot become a folder); cheap, so callers check before any work."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError("--out names a file, not a folder", path=out)
+    if (blocker := file_above(out)) is not None:
+        raise InputError(f"--out cannot be created below {blocker}: it is a file, not a folder", path=out)
+    return out

@@ -23,9 +23,9 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from afford._errors import DataNotFoundError
+        from afford._io import check_out_dir
         from afford.evaluate.kitti import (
             KittiHeadingConfig,
-            check_out_dir,
             kitti_heading_study,
             read_kitti_drive,
             write_study,

@@ -544,8 +544,8 @@ def evaluate(
         What was written to ``metrics.json``.
     """
     from afford import __version__
+    from afford._io import check_out_dir
     from afford.dataset.reader import images_fingerprint, read_views, views_hash
-    from afford.evaluate.kitti import check_out_dir
     from afford.evaluate.overlap import training_overlap
     from afford.train import load_run
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from afford._errors import InputError
-from afford._io import atomic_path
+from afford._io import atomic_path, file_above
 
 MIN_OPSET = 17
 
@@ -79,11 +79,8 @@ def check_export_args(path: str | Path, *, opset: int = MIN_OPSET, tolerance: fl
     path = Path(path)
     if path.is_dir():
         raise InputError("is a folder; give the .onnx file to write", path=path)
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise InputError(f"cannot write below {parent}: it is a file, not a folder", path=path)
-            break
+    if (blocker := file_above(path)) is not None:
+        raise InputError(f"cannot write below {blocker}: it is a file, not a folder", path=path)
 
 
 def _max_diff(name: str, a: np.ndarray, b: np.ndarray) -> float:

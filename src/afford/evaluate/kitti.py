@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_open, atomic_path, write_json_atomic
+from afford._io import atomic_open, atomic_path, check_out_dir, write_json_atomic
 
 OXTS_COLUMNS = (
     "lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af", "al",
@@ -41,7 +41,7 @@ OXTS_COLUMNS = (
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _STAMP = re.compile(r"\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2}(\.\d{1,9})?$")
 
-__all__ = ["KittiDrive", "KittiHeadingConfig", "check_out_dir", "kitti_heading_study", "kitti_to_view", "read_kitti_drive", "write_study"]
+__all__ = ["KittiDrive", "KittiHeadingConfig", "kitti_heading_study", "kitti_to_view", "read_kitti_drive", "write_study"]
 
 
 @dataclass(frozen=True)
@@ -366,20 +366,6 @@ def kitti_heading_study(run: Any, drive: KittiDrive, *, config: KittiHeadingConf
             f"min_turn_deg {config.min_turn_deg:g}: too little to test whether the prediction turns with the car "
             f"(its own spread is {summary['pred_spread_deg']:.2f} deg); run the study on a longer drive or more frames")
     return frames, summary
-
-
-def check_out_dir(out: str | Path) -> Path:
-    """``out`` as a Path, or :class:`InputError` when it, or the nearest existing folder above it, is a
-    file (so it cannot become a folder); cheap, so callers check before any work."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError("--out names a file, not a folder", path=out)
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise InputError(f"--out cannot be created below {parent}: it is a file, not a folder", path=out)
-            break
-    return out
 
 
 def write_study(frames: pd.DataFrame, summary: dict[str, Any], out: str | Path) -> Path:
