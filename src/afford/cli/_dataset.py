@@ -85,20 +85,31 @@ def register(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Seed for --by block and random."),
         like: Path | None = typer.Option(None, "--like", help="Take each panorama's side from the nearest panorama of this "
                                          "split dataset (e.g. renders of a real dataset's map); --by and the fractions are then unused."),
+        folds: int = typer.Option(0, "--folds", help="Geographic K-fold cross-validation: cut the panoramas into K parts "
+                                  "by --by (strips, blocks); --fold is the test side, --test-fraction unused."),
+        fold: int = typer.Option(0, "--fold", help="Which of the --folds parts is the test side (0 .. K-1)."),
+        into: Path | None = typer.Option(None, "--into", help="Leave DATASET as it is and write the split into this light "
+                                         "copy (own views.parquet, images linked): one folder per fold."),
     ) -> None:
         """Assign train/val/test geographically (whole panoramas, with a buffer between sides)."""
         from rich.console import Console
         from rich.table import Table
 
+        from afford._errors import InputError
         from afford.dataset.split import SplitConfig, split_dataset, split_dataset_like
 
+        where = f" into {into}" if into is not None else ""
         if like is not None:
-            counts = split_dataset_like(dataset, like, buffer_m=buffer_m)
-            title = f"{dataset}: split like {like}, buffer {buffer_m:g} m"
+            if folds:
+                raise InputError("--folds and --like exclude each other: --like copies another split as it is")
+            counts = split_dataset_like(dataset, like, buffer_m=buffer_m, into=into)
+            title = f"{dataset}: split like {like}, buffer {buffer_m:g} m{where}"
         else:
             counts = split_dataset(dataset, SplitConfig(by=by, test_fraction=test_fraction, val_fraction=val_fraction,
-                                                        buffer_m=buffer_m, block_m=block_m, reverse=reverse, seed=seed))
-            title = f"{dataset}: split by {by}, buffer {buffer_m:g} m"
+                                                        buffer_m=buffer_m, block_m=block_m, reverse=reverse, seed=seed,
+                                                        folds=folds, fold=fold), into=into)
+            title = (f"{dataset}: split by {by}" + (f", fold {fold} of {folds}" if folds else "")
+                     + f", buffer {buffer_m:g} m{where}")
         table = Table(title=title)
         table.add_column("side")
         table.add_column("panoramas", justify="right")

@@ -1,4 +1,4 @@
-"""``afford evaluate``, ``afford predict``, ``afford export`` and ``afford compare-runs``."""
+"""``afford evaluate``, ``afford predict``, ``afford export``, ``afford compare-runs`` and ``afford pool-folds``."""
 
 from __future__ import annotations
 
@@ -33,8 +33,6 @@ def register(app: typer.Typer) -> None:
 
         from afford.evaluate import EvaluateConfig, command_line
         from afford.evaluate import evaluate as run_evaluate
-        from afford.evaluate.metrics import predictions_collapsed
-
         config = EvaluateConfig(split=split, which=which, n_resamples=resamples, seed=seed, confidence=confidence,
                                 cluster=cluster, threshold=_parse_threshold(threshold), batch_size=batch_size, n_examples=examples,
                                 figures=figures)  # type: ignore[arg-type]
@@ -42,23 +40,7 @@ def register(app: typer.Typer) -> None:
         metrics = run_evaluate(run, dataset, out=out, config=config, human=human,
                                baseline_dataset=baseline_dataset, command=command)
         console = Console(stderr=True)
-        for task, res in metrics["tasks"].items():
-            if "skipped" in res:
-                console.print(f"{task}: not evaluated ({res['skipped']})")
-                continue
-            if "unscoreable" in res:
-                console.print(f"{task}: not scoreable ({res['unscoreable']}, n={res['n_evaluated']})")
-                continue
-            p = res["primary_metric"]
-            m = res["metrics"][p]
-            if m["difference"]["ci"] is None:  # as report.md: no interval, no verdict
-                verdict = f"too few to judge: {res['no_interval']}" if "no_interval" in res else "undefined"
-            else:
-                verdict = "beats baseline" if m["beats_baseline"] else "does NOT beat baseline"
-            if predictions_collapsed(res):
-                verdict += "; predictions collapsed to one answer"
-            console.print(f"{task}: {p} model {m['model']['value']:.4g} vs baseline {m['baseline']['value']:.4g} "
-                          f"({verdict}, n={res['n_evaluated']})")
+        _print_verdicts(console, metrics["tasks"])
         from afford.evaluate.overlap import overlap_warnings
 
         for warning in overlap_warnings(metrics.get("training_overlap", [])):
@@ -124,6 +106,58 @@ def register(app: typer.Typer) -> None:
         from afford.evaluate.report import compare_runs
 
         typer.echo(compare_runs(reports))
+
+    @app.command("pool-folds")
+    def pool_folds_cmd(
+        reports: list[Path] = typer.Argument(..., help="Report folders of afford evaluate, one per cross-validation fold."),
+        out: Path = typer.Option(..., "--out", help="Folder for the pooled metrics.json, report.md, predictions.parquet."),
+        resamples: int = typer.Option(2000, "--resamples", help="Bootstrap resamples (>= 1000)."),
+        seed: int = typer.Option(0, "--seed", help="Bootstrap seed."),
+        confidence: float = typer.Option(0.95, "--confidence", help="Two-sided level of the percentile CIs."),
+        cluster: str = typer.Option("auto", "--cluster", help="Resample panoramas (pano), views (none), or pano when pano_id exists (auto)."),
+    ) -> None:
+        """Score K folds' test sets as one (afford split --folds K): each view with its own fold's run, baseline and threshold."""
+        import shlex
+
+        from rich.console import Console
+
+        from afford.evaluate.crossval import PoolConfig, pool_folds
+
+        config = PoolConfig(n_resamples=resamples, seed=seed, confidence=confidence, cluster=cluster)
+        command = shlex.join(["afford", "pool-folds", *map(str, reports), "--out", str(out), "--resamples", str(resamples),
+                              "--seed", str(seed), "--confidence", repr(float(confidence)), "--cluster", cluster])
+        pooled = pool_folds(reports, out=out, config=config, command=command)
+        console = Console(stderr=True)
+        _print_verdicts(console, pooled["tasks"])
+        if not pooled["fold_check"]["checked"]:
+            console.print(f"[yellow]note: {pooled['fold_check']['note']}[/yellow]", soft_wrap=True)
+        elif pooled["fold_check"]["missing"]:
+            console.print(f"[yellow]warning: folds {pooled['fold_check']['missing']} are missing[/yellow]")
+        console.print(f"report: {out / 'report.md'}")
+
+
+def _print_verdicts(console, tasks: dict) -> None:
+    """One line per task: primary metric of model and baseline, and the verdict report.md gives."""
+    from afford.evaluate.metrics import predictions_collapsed
+
+    for task, res in tasks.items():
+        if "skipped" in res:
+            console.print(f"{task}: not evaluated ({res['skipped']})")
+            continue
+        if "unscoreable" in res:
+            console.print(f"{task}: not scoreable ({res['unscoreable']}, n={res['n_evaluated']})")
+            continue
+        p = res["primary_metric"]
+        m = res["metrics"][p]
+        if m["difference"]["ci"] is None:  # as report.md: no interval, no verdict
+            verdict = f"too few to judge: {res['no_interval']}" if "no_interval" in res else "undefined"
+        else:
+            verdict = "beats baseline" if m["beats_baseline"] else "does NOT beat baseline"
+        if predictions_collapsed(res):
+            verdict += "; predictions collapsed to one answer"
+        base = m["baseline"]["value"]
+        console.print(f"{task}: {p} model {m['model']['value']:.4g} vs baseline "
+                      f"{'n/a' if base is None else format(base, '.4g')} ({verdict}, n={res['n_evaluated']})")
 
 
 def _parse_threshold(text: str) -> float | str:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -56,6 +57,17 @@ class SplitConfig:
         Take the test area from the west (south) end instead.
     seed
         For ``block`` and ``random``.
+    folds, fold
+        Geographic K-fold cross-validation: with ``folds`` = K >= 2 the panoramas are cut into K
+        parts by the same method (``longitude``/``latitude``: K strips, fold 0 the eastern-
+        (northern-)most, or the western-most with ``reverse``; ``block``: whole blocks dealt into K
+        parts of equal size; ``random``: per panorama), and part ``fold`` is the test side;
+        ``test_fraction`` is then unused (the test share is 1/K). Val is ``val_fraction`` of the
+        panoramas taken from the rest: for strips the panoramas next to the test strip (west, or east
+        of the western-most strip), so train keeps the far side; for blocks, whole blocks. Running
+        ``fold`` = 0 .. K-1 with one seed puts every panorama on the test side exactly once (but those
+        a buffer removes), which :func:`afford.evaluate.pool_folds` scores as one test set. With
+        ``longitude`` and K = 5, fold 0 is the default split's test strip.
     """
 
     by: SplitBy = "longitude"
@@ -65,6 +77,8 @@ class SplitConfig:
     block_m: float = 250.0
     reverse: bool = False
     seed: int = 0
+    folds: int = 0
+    fold: int = 0
 
     def __post_init__(self) -> None:
         if self.by not in ("longitude", "latitude", "block", "random"):
@@ -76,6 +90,16 @@ class SplitConfig:
                              f"{self.buffer_m:g} and {self.block_m:g}")
         if self.seed < 0:  # numpy seeds are non-negative
             raise InputError(f"seed must be a non-negative integer, got {self.seed}")
+        if self.folds == 1 or self.folds < 0 or not (0 <= self.fold < max(self.folds, 1)):
+            raise InputError(f"folds must be 0 (no cross-validation) or >= 2 and fold in 0 .. folds - 1, "
+                             f"got folds {self.folds}, fold {self.fold}")
+        if self.folds and self.val_fraction + 1.0 / self.folds >= 1:
+            raise InputError(f"val_fraction {self.val_fraction:g} and a test fold of 1/{self.folds} leave no train side")
+
+    @property
+    def test_share(self) -> float:
+        """The test side's share of panoramas before the buffer: ``1 / folds`` or ``test_fraction``."""
+        return 1.0 / self.folds if self.folds else self.test_fraction
 
 
 def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitConfig()) -> np.ndarray:
@@ -87,6 +111,8 @@ def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitC
     frame = LocalFrame.around(lat, lon)
     x, y = frame.to_xy(lat, lon)
     rng = np.random.default_rng(config.seed)
+    if config.folds:
+        return _check_sides(_apply_buffer(sides := _fold_sides(x, y, config, rng), x, y, config.buffer_m), sides, config)
     n_test, n_val = int(round(config.test_fraction * n)), int(round(config.val_fraction * n))
     if config.by in ("longitude", "latitude"):
         key = x if config.by == "longitude" else y
@@ -110,8 +136,8 @@ def _check_sides(out: np.ndarray, before: np.ndarray, config: SplitConfig) -> np
     Too few panoramas round a side's share to 0, and a buffer wider than a side's strip (``val`` lies
     between ``test`` and ``train``) swallows it; either way training or evaluation would fail later.
     """
-    wanted = {"test": config.test_fraction, "val": config.val_fraction,
-              "train": 1.0 - config.test_fraction - config.val_fraction}
+    wanted = {"test": config.test_share, "val": config.val_fraction,
+              "train": 1.0 - config.test_share - config.val_fraction}
     for side, fraction in wanted.items():
         if fraction > 0 and not (out == side).any():
             had = int((before == side).sum())
@@ -122,28 +148,80 @@ def _check_sides(out: np.ndarray, before: np.ndarray, config: SplitConfig) -> np
     return out
 
 
-def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_val: int, block_m: float) -> np.ndarray:
-    """Sides for panoramas in ``block`` (block index per panorama), blocks never cut in two.
+def _fold_sides(x: np.ndarray, y: np.ndarray, config: SplitConfig, rng: np.random.Generator) -> np.ndarray:
+    """Sides (before the buffer) of fold ``config.fold`` of ``config.folds`` (see :class:`SplitConfig`)."""
+    n, k = len(x), config.folds
+    n_val = int(round(config.val_fraction * n))
+    bounds = [int(round(i * n / k)) for i in range(k + 1)]  # fold i = ranks bounds[i]:bounds[i+1]
+    lo, hi = bounds[config.fold], bounds[config.fold + 1]
+    split = np.full(n, "train", dtype=object)
+    if config.by == "block":
+        bx, by = np.floor(x / config.block_m).astype(np.int64), np.floor(y / config.block_m).astype(np.int64)
+        _, block = np.unique(np.stack([bx, by], axis=1), axis=0, return_inverse=True)
+        block = block.ravel()
+        targets = [bounds[i + 1] - bounds[i] for i in range(k)]
+        part = _deal_blocks(block, rng, targets)
+        if _empty_parts(part, targets):
+            raise InputError(f"only {len(np.unique(block))} blocks of {config.block_m:g} m hold panoramas, too few "
+                             f"for {k} folds; use a smaller block_m")
+        test = part == config.fold
+        split[test] = "test"
+        rest = np.flatnonzero(~test)  # val: whole blocks of the others, dealt as a normal block split does
+        _, sub = np.unique(block[rest], return_inverse=True)
+        sides = _whole_blocks(sub.ravel(), rng, 0, n_val, config.block_m)
+        split[rest] = sides
+        return split
+    if config.by in ("longitude", "latitude"):
+        key = x if config.by == "longitude" else y
+        order = np.argsort(-key if not config.reverse else key, kind="stable")
+        val = order[hi : hi + n_val] if hi + n_val <= n else order[max(lo - n_val, 0) : lo]
+    else:  # random: one permutation for every fold, so the folds partition the panoramas
+        order = rng.permutation(n)
+        others = np.r_[order[hi:], order[:lo]]
+        val = others[:n_val]
+    split[order[lo:hi]] = "test"
+    split[val] = "val"
+    return split
 
-    Blocks are dealt in a random order, each to the side that is least full relative to its target
-    (ties: test, val, train), so every side gets close to its share however unequal the blocks are
-    (giving a block the side of its first panorama in a random panorama order let one straddling
-    block take the whole val share). A side with a non-zero target that gets no block is an error.
+
+def _deal_blocks(block: np.ndarray, rng: np.random.Generator, targets: list[int]) -> np.ndarray:
+    """Part (index into ``targets``, panoramas per part) of each panorama, blocks never cut in two.
+
+    Blocks are dealt in a random order, each to the part that is least full relative to its target
+    (ties: the first part; parts with target 0 get none), so every part gets close to its share however
+    unequal the blocks are (giving a block the side of its first panorama in a random panorama order
+    let one straddling block take the whole val share).
     """
-    n = len(block)
-    targets = {"test": n_test, "val": n_val, "train": n - n_test - n_val}
-    filled = dict.fromkeys(targets, 0)
     sizes = np.bincount(block)
-    side_of = np.empty(len(sizes), dtype=object)
+    want = np.asarray(targets, np.float64)
+    filled = np.zeros(len(want))
+    part_of = np.empty(len(sizes), dtype=np.int64)
     for b in rng.permutation(len(sizes)):
-        side = min((s for s in targets if targets[s] > 0), key=lambda s: filled[s] / targets[s])
-        side_of[b] = side
-        filled[side] += int(sizes[b])
-    empty = [s for s in targets if targets[s] > 0 and filled[s] == 0]
+        p = int(np.argmin(np.where(want > 0, filled / np.maximum(want, 1), np.inf)))
+        part_of[b] = p
+        filled[p] += sizes[b]
+    return part_of[block]
+
+
+def _empty_parts(part: np.ndarray, targets: list[int]) -> list[int]:
+    """Parts with a non-zero target that got no panorama."""
+    got = np.bincount(part, minlength=len(targets))
+    return [i for i, t in enumerate(targets) if t > 0 and got[i] == 0]
+
+
+def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_val: int, block_m: float) -> np.ndarray:
+    """Sides (test, val, train) for panoramas in ``block`` (block index per panorama): :func:`_deal_blocks`.
+
+    A side with a non-zero target that gets no block is an error.
+    """
+    names = np.array(["test", "val", "train"], dtype=object)
+    targets = [n_test, n_val, len(block) - n_test - n_val]
+    part = _deal_blocks(block, rng, targets)
+    empty = _empty_parts(part, targets)
     if empty:
-        raise InputError(f"only {len(sizes)} blocks of {block_m:g} m hold panoramas: none is left for "
-                         f"{', '.join(empty)}; use a smaller block_m")
-    return side_of[block]
+        raise InputError(f"only {len(np.unique(block))} blocks of {block_m:g} m hold panoramas: none is left for "
+                         f"{', '.join(names[empty])}; use a smaller block_m")
+    return names[part]
 
 
 def _apply_buffer(split: np.ndarray, x: np.ndarray, y: np.ndarray, buffer_m: float) -> np.ndarray:
@@ -244,8 +322,15 @@ def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, 
     return json.loads(json.dumps(counts))
 
 
-def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) -> dict[str, dict]:
+def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig(), *,
+                  into: str | Path | None = None) -> dict[str, dict]:
     """Write a ``split`` column into ``DIR/views.parquet`` (atomically) and ``DIR/split.json``.
+
+    With ``into``, ``DIR`` is left as it is and the split goes into a light copy instead: ``into/``
+    gets its own ``views.parquet`` and ``split.json``, a copy of ``dataset.json`` and an ``images``
+    link to ``DIR/images`` (no pixels are copied), so several splits of one build (the folds of a
+    cross-validation) can be trained and evaluated side by side. Splitting into the same copy again
+    replaces its split; a folder that is not such a copy of ``DIR`` is refused.
 
     Returns counts of panoramas and views per side, and the OSM ways shared between sides
     (:func:`_shared_ways`).
@@ -253,12 +338,42 @@ def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig()) 
     Raises
     ------
     InputError
-        A side with a non-zero fraction gets no panorama (too few panoramas, or a buffer wider than it).
+        A side with a non-zero fraction gets no panorama (too few panoramas, or a buffer wider than it),
+        or ``into`` is in the way.
     """
     root = Path(dataset_dir)
     path, views, panos = _read_panoramas(root)
     sides = pd.Series(assign_splits(panos["lat"].to_numpy(), panos["lon"].to_numpy(), config), index=panos.index)
-    return _write_split(root, path, views, sides, asdict(config))
+    record = asdict(config)
+    if into is None:
+        return _write_split(root, path, views, sides, record)
+    target = _light_copy(root, Path(into))
+    return _write_split(target, target / "views.parquet", views, sides, {**record, "copy_of": str(root.resolve())})
+
+
+def _light_copy(root: Path, into: Path) -> Path:
+    """``into`` made (or found) as a split copy of dataset ``root``: ``images`` linked, ``dataset.json`` copied."""
+    from afford._io import check_out_dir
+
+    check_out_dir(into)
+    images = (root / "images").resolve()
+    link = into / "images"
+    if into.resolve() == root.resolve():
+        raise InputError("--into names the dataset itself; leave it out to split the dataset in place", path=into)
+    if into.exists() and any(into.iterdir()):
+        if not (link.is_symlink() and link.resolve() == images):
+            raise InputError(f"exists and is not a split copy of {root} (its images/ would be a link to "
+                             f"{images}); choose an empty or new folder", path=into)
+    else:
+        into.mkdir(parents=True, exist_ok=True)
+        tmp = into / ".images.link.tmp"
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(images, target_is_directory=True)
+        tmp.rename(link)  # atomic: a copy has its images link or nothing
+    if (root / "dataset.json").is_file():
+        with atomic_path(into / "dataset.json") as tmp:
+            shutil.copyfile(root / "dataset.json", tmp)
+    return into
 
 
 def _read_split_config(path: Path) -> dict | None:
@@ -271,11 +386,12 @@ def _read_split_config(path: Path) -> dict | None:
                          path=path) from None
 
 
-def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffer_m: float = 30.0) -> dict[str, dict]:
+def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffer_m: float = 30.0, *,
+                       into: str | Path | None = None) -> dict[str, dict]:
     """Split ``DIR`` as the already split dataset ``reference_dir`` is (:func:`assign_splits_like`).
 
-    Writes and returns what :func:`split_dataset` does; ``split.json`` names the reference and
-    copies its split config.
+    Writes and returns what :func:`split_dataset` does (``into``: a light copy, as there);
+    ``split.json`` names the reference and copies its split config.
 
     Raises
     ------
@@ -296,4 +412,7 @@ def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffe
     ref_json = ref_root / "split.json"
     ref_config = _read_split_config(ref_json) if ref_json.is_file() else None
     config = {"by": "like", "like": str(ref_root.resolve()), "buffer_m": buffer_m, "reference_config": ref_config}
-    return _write_split(root, path, views, sides, config)
+    if into is None:
+        return _write_split(root, path, views, sides, config)
+    target = _light_copy(root, Path(into))
+    return _write_split(target, target / "views.parquet", views, sides, {**config, "copy_of": str(root.resolve())})

@@ -31,6 +31,7 @@ import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
 from afford._io import atomic_open, atomic_path, write_json_atomic
+from afford.evaluate.crossval import pool_folds
 from afford.evaluate.metrics import (
     ACCURACY_METRIC,
     METRICS,
@@ -50,7 +51,7 @@ from afford.evaluate.report import compare_runs, render_report
 from afford.geo import wrap_deg
 from afford.label.affordances import BY_NAME, NUM_LANES_CLASSES, TASK_NAMES
 
-__all__ = ["SPLITS", "EvaluateConfig", "best_threshold", "command_line", "compare_runs", "evaluate", "read_human"]
+__all__ = ["SPLITS", "EvaluateConfig", "best_threshold", "command_line", "compare_runs", "evaluate", "pool_folds", "read_human"]
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 _CHUNK_VIEWS = 512  # views per resumable prediction chunk

@@ -613,7 +613,7 @@ def evaluate_task(
     *,
     groups: np.ndarray | None = None,
     boot: BootstrapConfig = BootstrapConfig(),
-    threshold: float = 0.5,
+    threshold: float | np.ndarray = 0.5,
 ) -> dict[str, Any]:
     """Every metric of ``task`` for the model and its baseline on the same rows, with CIs.
 
@@ -626,7 +626,10 @@ def evaluate_task(
         applicable), in label units; for binary tasks ``pred`` is the probability of
         class 1, thresholded at ``threshold``.
     baseline
-        From :func:`fit_baseline` on the train split.
+        From :func:`fit_baseline` on the train split, or a per-row one with the same methods
+        (:class:`afford.evaluate.crossval.PooledBaseline`: each cross-validation fold's own constant).
+    threshold
+        A probability, or one per row (pooled folds, each with its own tuned threshold).
     groups
         ``(n,)`` panorama id per row for the cluster bootstrap, or ``None``.
 
@@ -671,7 +674,7 @@ def evaluate_task(
         "n_evaluated": n,
         "bootstrap": "pano" if use_groups is not None else "view",
         "n_clusters": _group_index(use_groups, n)[1],
-        "baseline": asdict(baseline),
+        "baseline": baseline.to_dict() if hasattr(baseline, "to_dict") else asdict(baseline),
         "metrics": metrics,
         "primary_metric": primary,
         "beats_baseline": metrics[primary]["beats_baseline"],

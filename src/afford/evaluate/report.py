@@ -79,11 +79,7 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]], level: str
         f"{'panoramas' if res['bootstrap'] == 'pano' else 'resampling units'}); "
         f"unknown label, skipped: {res['n_unknown']}"
         + (f"; not applicable (no intersection ahead): {res['n_not_applicable']}" if res.get("n_not_applicable") else ""),
-        f"- baseline: {base['description']} = {base['value']:.4g}{unit} (from {base['n_train']} train views; "
-        + {"angle": "mean resultant length R = {:.3f}", "regression": "train std {:.3g}" + unit}.get(
-            base["kind"], "majority share {:.3f}").format(base["spread"]) + ")"
-        + (f"; accuracies score the majority class {base['class_value']:.4g}"
-           if base.get("class_value") not in (None, base["value"]) else ""),
+        _baseline_line(base, unit),
     ]
     if "class_balance" in res:
         lines.append("- class balance (true): " + ", ".join(f"{k}: {v}" for k, v in res["class_balance"].items()))
@@ -139,6 +135,20 @@ def _task_section(res: dict[str, Any], figures: dict[str, list[str]], level: str
         lines.append(f"![{Path(fig).stem}]({fig})")
     lines.append("")
     return lines
+
+
+def _baseline_line(base: dict[str, Any], unit: str) -> str:
+    """The baseline line of a task section; a pooled cross-validation's (``folds``) lists each fold's constant."""
+    if "folds" in base:
+        return (f"- baselines: {base['description']}, per fold: "
+                + ", ".join(f"{b['value']:.4g}{unit}" + (f" (accuracies: {b['class_value']:.4g})"
+                                                         if b.get("class_value") not in (None, b["value"]) else "")
+                            for b in base["folds"]) + f" (from {base['n_train']} train views in all)")
+    return (f"- baseline: {base['description']} = {base['value']:.4g}{unit} (from {base['n_train']} train views; "
+            + {"angle": "mean resultant length R = {:.3f}", "regression": "train std {:.3g}" + unit}.get(
+                base["kind"], "majority share {:.3f}").format(base["spread"]) + ")"
+            + (f"; accuracies score the majority class {base['class_value']:.4g}"
+               if base.get("class_value") not in (None, base["value"]) else ""))
 
 
 def _spread_lines(res: dict[str, Any]) -> list[str]:

@@ -1,0 +1,211 @@
+"""Geographic K-fold cross-validation: `afford split --folds --into` and `afford pool-folds`."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from afford._errors import DataNotFoundError, InputError
+from afford.cli import main
+from afford.dataset.reader import read_views
+from afford.dataset.split import SplitConfig, assign_splits, split_dataset
+from afford.dataset.synthetic import make_toy_dataset
+from afford.evaluate import EvaluateConfig, evaluate
+from afford.evaluate.crossval import PoolConfig, pool_folds
+from afford.evaluate.report import compare_runs
+from afford.geo import LocalFrame
+
+# --------------------------------------------------------------------------- the folds
+
+
+def _grid(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    return 37.77 + rng.uniform(0, 0.02, n), -122.42 + rng.uniform(0, 0.03, n)
+
+
+@pytest.mark.parametrize("by", ["longitude", "latitude", "block", "random"])
+def test_the_test_folds_partition_the_panoramas(by):
+    lat, lon = _grid()
+    k = 4
+    sides = [assign_splits(lat, lon, SplitConfig(by=by, folds=k, fold=i, val_fraction=0.1, buffer_m=40, block_m=400))
+             for i in range(k)]
+    test = np.stack([s == "test" for s in sides])
+    assert (test.sum(axis=0) == 1).all()  # every panorama is a test panorama of exactly one fold (test is never buffered)
+    assert all(abs(t.sum() - len(lat) / k) <= (len(lat) / k) * (0.35 if by == "block" else 0.01) for t in test)
+    frame = LocalFrame.around(lat, lon)
+    x, y = frame.to_xy(lat, lon)
+    d = np.hypot(x[:, None] - x[None], y[:, None] - y[None])
+    for s in sides:
+        assert {"train", "val", "test"} <= set(s)
+        for a, b in (("train", "test"), ("train", "val"), ("val", "test")):
+            assert d[np.ix_(s == a, s == b)].min() >= 40  # the buffer holds in every fold
+
+
+def test_fold_zero_of_five_strips_is_the_default_split():
+    lat, lon = _grid(757, seed=1)
+    default = assign_splits(lat, lon, SplitConfig(by="longitude", test_fraction=0.2, val_fraction=0.1))
+    fold0 = assign_splits(lat, lon, SplitConfig(by="longitude", folds=5, fold=0, val_fraction=0.1))
+    assert (default == fold0).all()
+    # the western-most strip takes its val strip from the east side of it (there is nothing west of it)
+    last = assign_splits(lat, lon, SplitConfig(by="longitude", folds=5, fold=4, val_fraction=0.1, buffer_m=0))
+    assert lon[last == "val"].min() > lon[last == "test"].max()
+    assert lon[last == "train"].min() > lon[last == "val"].max()
+
+
+@pytest.mark.parametrize("kwargs", [dict(folds=1), dict(folds=-2), dict(folds=3, fold=3), dict(folds=0, fold=1),
+                                    dict(folds=2, val_fraction=0.5)])
+def test_bad_fold_settings_are_refused(kwargs):
+    with pytest.raises(InputError):
+        SplitConfig(**kwargs)
+
+
+def test_too_few_blocks_for_the_folds_is_one_clear_error():
+    lat, lon = _grid(50)
+    with pytest.raises(InputError, match="too few for 8 folds"):
+        assign_splits(lat, lon, SplitConfig(by="block", block_m=5000, folds=8))
+
+
+def test_split_into_a_light_copy_leaves_the_dataset_alone(tmp_path):
+    ds = make_toy_dataset(tmp_path / "ds", 60, seed=1, size=32)
+    before = (ds / "views.parquet").read_bytes()
+    counts = split_dataset(ds, SplitConfig(folds=3, fold=1, buffer_m=0), into=tmp_path / "f1")
+    assert (ds / "views.parquet").read_bytes() == before
+    copy = tmp_path / "f1"
+    assert (copy / "images").is_symlink() and (copy / "images").resolve() == (ds / "images").resolve()
+    assert json.loads((copy / "split.json").read_text())["config"]["copy_of"] == str(ds.resolve())
+    assert (copy / "dataset.json").read_bytes() == (ds / "dataset.json").read_bytes()
+    views = read_views(copy)  # a dataset like any other: every image found through the link
+    assert views["split"].value_counts().to_dict() == counts["views"]
+    assert not (ds / ".cache").exists()
+    # again into the same copy: its split is replaced; a folder that is not a copy of ds is refused
+    split_dataset(ds, SplitConfig(folds=3, fold=2, buffer_m=0), into=copy)
+    assert json.loads((copy / "split.json").read_text())["config"]["fold"] == 2
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="not a split copy"):
+        split_dataset(ds, SplitConfig(folds=3, fold=0), into=tmp_path / "other")
+    with pytest.raises(InputError, match="the dataset itself"):
+        split_dataset(ds, SplitConfig(folds=3, fold=0), into=ds)
+
+
+def test_cli_split_folds_into(tmp_path, capsys):
+    ds = make_toy_dataset(tmp_path / "ds", 60, seed=2, size=32)
+    assert main(["split", str(ds), "--folds", "3", "--fold", "2", "--buffer-m", "0", "--into", str(tmp_path / "f2")]) == 0
+    assert "fold 2 of 3" in " ".join(capsys.readouterr().out.split())  # the table title wraps
+    assert main(["split", str(ds), "--folds", "3", "--like", str(tmp_path / "f2")]) != 0
+    assert "--folds and --like" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- pooling
+
+
+@pytest.fixture(scope="module")
+def folds(tmp_path_factory):
+    """Two folds of a toy dataset, a tiny afford-net run trained and evaluated on each."""
+    from afford.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("cv")
+    ds = make_toy_dataset(root / "ds", 300, seed=4, size=48)
+    reports = []
+    for i in range(2):
+        split_dataset(ds, SplitConfig(by="longitude", folds=2, fold=i, val_fraction=0.15, buffer_m=0), into=root / f"f{i}")
+        config = TrainConfig(model="afford-net", input_size=48, epochs=2, batch_size=32, lr=3e-3, augment="none",
+                             seed=i, device="cpu", checkpoint_minutes=0)
+        train(root / f"f{i}", config, root / f"run{i}", progress=False)
+        evaluate(root / f"run{i}", root / f"f{i}", out=root / f"rep{i}",
+                 config=EvaluateConfig(n_resamples=1000, figures=False, threshold="val"))
+        reports.append(root / f"rep{i}")
+    return root, reports
+
+
+def test_pooled_scores_are_each_views_own_fold_scores(folds, tmp_path):
+    root, reports = folds
+    pooled = pool_folds(reports, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    per = [json.loads((r / "metrics.json").read_text()) for r in reports]
+    assert per[0]["thresholds"] != per[1]["thresholds"]  # so the per-fold thresholds are exercised
+    for task, res in pooled["tasks"].items():
+        n = [p["tasks"][task]["n_evaluated"] for p in per]
+        assert res["n_evaluated"] == sum(n)
+        # means over views (MAE, plain accuracy) pool as the view-weighted mean of the folds' own values:
+        # the model with each fold's threshold, the baseline with each fold's own constant
+        metric = {"heading_angle": "mae_deg", "distance_to_intersection": "mae_m",
+                  "num_lanes": "mae_lanes"}.get(task, "accuracy")
+        for who in ("model", "baseline"):
+            want = sum(k * p["tasks"][task]["metrics"][metric][who]["value"] for k, p in zip(n, per, strict=True)) / sum(n)
+            assert res["metrics"][metric][who]["value"] == pytest.approx(want, rel=1e-9, abs=1e-12)
+        assert res["bootstrap"] == "pano" and res["metrics"][metric]["model"]["ci"] is not None
+        assert [f["fold"] for f in res["per_fold"]] == ["rep0", "rep1"]
+        assert res["baseline"]["values"] == [p["tasks"][task]["baseline"]["value"] for p in per]
+    assert pooled["fold_check"]["checked"] and pooled["fold_check"]["missing"] == []
+    table = pd.read_parquet(tmp_path / "cv" / "predictions.parquet")
+    assert len(table) == sum(len(pd.read_parquet(r / "predictions.parquet")) for r in reports)
+    assert set(table["fold"]) == {"rep0", "rep1"}
+    text = (tmp_path / "cv" / "report.md").read_text()
+    assert "2 of the 2" in text and "every panorama outside the buffers is scored once" in text
+    assert "baselines: each fold's own" in text and "Per fold" in text
+    assert "afford-net" in compare_runs([tmp_path / "cv", *reports])  # a pooled report compares like any other
+
+
+def test_pooling_refuses_what_is_not_disjoint_folds(folds, tmp_path):
+    root, reports = folds
+    with pytest.raises(InputError, match="at least two"):
+        pool_folds(reports[:1], out=tmp_path / "a")
+    with pytest.raises(InputError, match="named twice"):
+        pool_folds([reports[0], reports[0]], out=tmp_path / "a")
+    dup = tmp_path / "rep0_again"
+    shutil.copytree(reports[0], dup)
+    with pytest.raises(InputError, match="more than one report"):
+        pool_folds([reports[0], dup], out=tmp_path / "a")
+    pool_folds(reports, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    with pytest.raises(InputError, match="pooled report already"):
+        pool_folds([tmp_path / "cv", reports[1]], out=tmp_path / "a")
+    gone = tmp_path / "no_preds"
+    shutil.copytree(reports[1], gone)
+    (gone / "predictions.parquet").unlink()
+    with pytest.raises(DataNotFoundError, match="no predictions.parquet"):
+        pool_folds([reports[0], gone], out=tmp_path / "a")
+    other = tmp_path / "other_model"
+    shutil.copytree(reports[1], other)
+    m = json.loads((other / "metrics.json").read_text())
+    m["run"]["config"]["model"] = "paper"
+    (other / "metrics.json").write_text(json.dumps(m))
+    with pytest.raises(InputError, match="different models"):
+        pool_folds([reports[0], other], out=tmp_path / "a")
+    assert not (tmp_path / "a").exists()  # nothing written by a refused pooling
+
+
+def test_missing_folds_and_foreign_splits_are_named(folds, tmp_path):
+    root, reports = folds
+    # a third fold's worth of config: the two reports claim to be folds 0 and 1 of 3 -> fold 2 missing
+    for i in range(2):
+        f = root / f"f{i}" / "split.json"
+        saved = f.read_text()
+        j = json.loads(saved)
+        j["config"]["folds"] = 3
+        f.write_text(json.dumps(j))
+    try:
+        pooled = pool_folds(reports, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+        assert pooled["fold_check"]["missing"] == [2]
+        assert "missing folds [2]" in (tmp_path / "cv" / "report.md").read_text()
+        j["config"]["seed"] = 7  # fold 1 now of another split setting
+        (root / "f1" / "split.json").write_text(json.dumps(j))
+        with pytest.raises(InputError, match="different splits .*seed"):
+            pool_folds(reports, out=tmp_path / "cv2")
+    finally:
+        for i in range(2):
+            j = json.loads((root / f"f{i}" / "split.json").read_text())
+            j["config"].update(folds=2, seed=0)
+            (root / f"f{i}" / "split.json").write_text(json.dumps(j))
+
+
+def test_cli_pool_folds(folds, tmp_path, capsys):
+    _, reports = folds
+    assert main(["pool-folds", *map(str, reports), "--out", str(tmp_path / "cv"), "--resamples", "1000"]) == 0
+    err = capsys.readouterr().err
+    assert "heading_angle: mae_deg model" in err and "report:" in err
+    assert main(["pool-folds", str(reports[0]), "--out", str(tmp_path / "x")]) != 0
+    assert "at least two folds" in capsys.readouterr().err
