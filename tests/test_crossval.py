@@ -147,6 +147,8 @@ def test_pooled_scores_are_each_views_own_fold_scores(folds, tmp_path):
     text = (tmp_path / "cv" / "report.md").read_text()
     assert "2 of the 2" in text and "every panorama outside the buffers is scored once" in text
     assert "baselines: each fold's own" in text and "Per fold" in text
+    for fig in ("folds", "accuracy_bars"):  # the per-fold forest plot and the pooled accuracy bars
+        assert (tmp_path / "cv" / "figures" / f"{fig}.png").stat().st_size > 10_000 and f"figures/{fig}.png" in text
     assert "afford-net" in compare_runs([tmp_path / "cv", *reports])  # a pooled report compares like any other
 
 

@@ -263,7 +263,7 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     # the package imports this module, so its figure helper is imported here, not at the top
     from afford.evaluate import _overview_figure
 
-    figures = {"overview": _overview_figure(results, fig_dir, human=False)}
+    figures = {"overview": _overview_figure(results, fig_dir, human=False), "folds": _folds_figure(results, fig_dir)}
     digest = hashlib.sha256("".join(sorted(str(m["dataset"].get("views_sha256", "")) for m in metrics)).encode()).hexdigest()
     level = config.confidence
     pooled = {
@@ -288,7 +288,7 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
         "figures": figures,
         "confidence_level": level,
     }
-    written = {out / f for f in figures["overview"]}
+    written = {out / f for group in figures.values() for f in group}
     for stale in fig_dir.glob("*.png"):
         if stale not in written:
             stale.unlink()
@@ -298,6 +298,30 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     with atomic_open(out / "report.md", "w", encoding="utf-8") as f:
         f.write(render_pooled(pooled))
     return pooled
+
+
+def _folds_figure(results: dict[str, Any], fig_dir: Path) -> list[str]:
+    """``figures/folds.png``: per affordance, each fold's primary metric beside its baseline, and the pooled one."""
+    from afford.evaluate import figures as F
+    from afford.evaluate.metrics import METRICS
+
+    panels = []
+    for task in TASK_NAMES:
+        res = results.get(task)
+        if res is None or "skipped" in res:
+            continue
+        p = res["primary_metric"]
+        rows = [(f"fold {i}", None, None, None) if f.get("skipped") else
+                (f"fold {i}", f["model"]["value"], f["model"].get("ci"), f["baseline"]["value"])
+                for i, f in enumerate(res["per_fold"])]
+        m = res["metrics"][p]
+        rows.append(("pooled", m["model"]["value"], m["model"]["ci"], m["baseline"]["value"]))
+        unit = f" ({METRICS[p].unit})" if METRICS[p].unit else ""
+        panels.append((f"{BY_NAME[task].abbrev}: {METRICS[p].label}{unit}", rows))
+    if not panels:
+        return []
+    path = F.folds_forest(panels, fig_dir / "folds.png", title="per fold and pooled")
+    return [str(path.relative_to(fig_dir.parent))]
 
 
 def _per_fold(task: str, metrics: list[dict[str, Any]], names: list[str]) -> list[dict[str, Any]]:
@@ -390,7 +414,7 @@ def render_pooled(pooled: dict[str, Any]) -> str:
                   if len(finite) > 1 else "-")
         lines.append(f"| {task} | " + " | ".join(cells) + f" | {spread} |")
     lines += ["", "(model [CI] vs baseline; ✓: that fold's own interval beats its baseline)", ""]
-    for fig in pooled["figures"].get("overview", []):
+    for fig in [*pooled["figures"].get("folds", []), *pooled["figures"].get("overview", [])]:
         lines += [f"![{Path(fig).stem}]({fig})", ""]
     for task in TASK_NAMES:
         res = pooled["tasks"].get(task)

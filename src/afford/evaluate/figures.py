@@ -173,3 +173,36 @@ def examples_grid(
                 ax.imshow(image)
             ax.set_title(caption, fontsize=7)
     return _save(fig, path)
+
+
+def folds_forest(
+    panels: Sequence[tuple[str, Sequence[tuple[str, float | None, Sequence[float] | None, float | None]]]],
+    path: Path,
+    *,
+    title: str,
+) -> Path:
+    """One panel per affordance: each fold's model value with its interval and that fold's baseline.
+
+    ``panels``: ``(panel title, rows)``, a row being ``(label, model value, [lo, hi] or None, baseline
+    value)``; the last row is usually the pooled one. Missing values are left out.
+    """
+    n = max(len(panels), 1)
+    cols = min(n, 4)
+    rows_n = (n + cols - 1) // cols
+    height = max(max((len(r) for _, r in panels), default=1) * 0.32 + 1.0, 2.0)
+    fig = Figure(figsize=(3.2 * cols, height * rows_n), layout="constrained")
+    for k, (name, rows) in enumerate(panels):
+        ax = fig.add_subplot(rows_n, cols, k + 1)
+        ys = np.arange(len(rows))[::-1]
+        for y, (_label, value, ci, base) in zip(ys, rows, strict=True):
+            if value is not None:
+                err = None if ci is None else [[value - ci[0]], [ci[1] - value]]
+                ax.errorbar([value], [y], xerr=err, fmt="o", ms=4, color=_COLORS["model"], capsize=2)
+            if base is not None:
+                ax.plot([base], [y], marker="|", ms=12, mew=2, color=_COLORS["baseline"], ls="none")
+        ax.set_yticks(ys, [r[0] for r in rows], fontsize=7)
+        ax.set_title(name, fontsize=8)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(axis="x", alpha=0.3)
+    fig.suptitle(f"{title} (dot: model with its interval; bar: baseline)", fontsize=9)
+    return _save(fig, path)
