@@ -180,28 +180,46 @@ def test_pooling_refuses_what_is_not_disjoint_folds(folds, tmp_path):
     assert not (tmp_path / "a").exists()  # nothing written by a refused pooling
 
 
+def _edited_copy(report, to, edit):
+    shutil.copytree(report, to)
+    m = json.loads((to / "metrics.json").read_text())
+    edit(m)
+    (to / "metrics.json").write_text(json.dumps(m))
+    return to
+
+
 def test_missing_folds_and_foreign_splits_are_named(folds, tmp_path):
+    _, reports = folds
+    per = [json.loads((r / "metrics.json").read_text()) for r in reports]
+    assert [p["dataset"]["split_config"]["fold"] for p in per] == [0, 1]  # recorded when evaluated
+    three = [_edited_copy(r, tmp_path / f"r{i}", lambda m: m["dataset"]["split_config"].update(folds=3))
+             for i, r in enumerate(reports)]
+    pooled = pool_folds(three, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    assert pooled["fold_check"]["missing"] == [2]
+    assert "missing folds [2]" in (tmp_path / "cv" / "report.md").read_text()
+    other = _edited_copy(three[1], tmp_path / "r1_seed", lambda m: m["dataset"]["split_config"].update(seed=7))
+    with pytest.raises(InputError, match="different splits .*seed"):
+        pool_folds([three[0], other], out=tmp_path / "cv2")
+    again = _edited_copy(three[1], tmp_path / "r1_fold0", lambda m: m["dataset"]["split_config"].update(fold=0))
+    with pytest.raises(InputError, match=r"fold\(s\) \[0\] appear in more than one report"):
+        pool_folds([three[0], again], out=tmp_path / "cv3")
+
+
+def test_reports_without_a_recorded_split_read_split_json_only_while_it_is_the_evaluated_one(folds, tmp_path):
     root, reports = folds
-    # a third fold's worth of config: the two reports claim to be folds 0 and 1 of 3 -> fold 2 missing
-    for i in range(2):
-        f = root / f"f{i}" / "split.json"
-        saved = f.read_text()
-        j = json.loads(saved)
-        j["config"]["folds"] = 3
-        f.write_text(json.dumps(j))
-    try:
-        pooled = pool_folds(reports, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
-        assert pooled["fold_check"]["missing"] == [2]
-        assert "missing folds [2]" in (tmp_path / "cv" / "report.md").read_text()
-        j["config"]["seed"] = 7  # fold 1 now of another split setting
-        (root / "f1" / "split.json").write_text(json.dumps(j))
-        with pytest.raises(InputError, match="different splits .*seed"):
-            pool_folds(reports, out=tmp_path / "cv2")
-    finally:
-        for i in range(2):
-            j = json.loads((root / f"f{i}" / "split.json").read_text())
-            j["config"].update(folds=2, seed=0)
-            (root / f"f{i}" / "split.json").write_text(json.dumps(j))
+    data = tmp_path / "f1"
+    shutil.copytree(root / "f1", data, symlinks=True)
+
+    def old_format(m):  # a report from before evaluate recorded its split, on a dataset folder of its own
+        del m["dataset"]["split_config"]
+        m["dataset"]["path"] = str(data)
+
+    old = [_edited_copy(reports[0], tmp_path / "r0", lambda m: m["dataset"].pop("split_config")),
+           _edited_copy(reports[1], tmp_path / "r1", old_format)]
+    assert pool_folds(old, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))["fold_check"]["checked"]
+    split_dataset(data, SplitConfig(by="longitude", folds=2, fold=0, val_fraction=0.15, buffer_m=0))  # re-split
+    check = pool_folds(old, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))["fold_check"]
+    assert not check["checked"] and "r1" in check["note"]
 
 
 def test_cli_pool_folds(folds, tmp_path, capsys):

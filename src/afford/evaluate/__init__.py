@@ -500,6 +500,14 @@ def command_line(
     return shlex.join(parts)
 
 
+def _split_config(dataset: Path) -> dict[str, Any] | None:
+    """The ``config`` of ``dataset/split.json`` as it is now (the split evaluated), or None without one."""
+    try:
+        return json.loads((dataset / "split.json").read_text(encoding="utf-8"))["config"]
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+        return None
+
+
 def _checkpoint_hash(run_dir: Path, which: str) -> str:
     files = [run_dir / f"{which}.pt"] if (run_dir / f"{which}.pt").is_file() else sorted(run_dir.rglob(f"{which}.pt"))
     h = hashlib.sha256()
@@ -650,7 +658,8 @@ def evaluate(
         "run": {"path": str(run_dir), "which": config.which, "config": run_config, "tasks": list(tasks),
                 "checkpoint_sha256": ckpt_sha, "input_size": int(run.input_size),
                 "epoch": getattr(run, "epoch", None), "step": getattr(run, "step", None)},
-        "dataset": {"path": str(dataset), "views_sha256": views_sha, "n_split": len(split_rows),
+        "dataset": {"path": str(dataset), "views_sha256": views_sha, "split_config": _split_config(dataset),
+                    "n_split": len(split_rows),
                     "n_split_labelled": len(rows),
                     "n_panoramas": None if groups_all is None else int(len(set(groups_all)))},
         "baseline_dataset": str(base_src),

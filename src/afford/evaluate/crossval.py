@@ -126,22 +126,30 @@ def _read_report(path: Path) -> tuple[dict[str, Any], pd.DataFrame]:
     return metrics, preds
 
 
-def _fold_of_dataset(dataset: str) -> dict[str, Any] | None:
-    """The ``split.json`` config of an evaluated dataset folder, or None where there is none to read."""
-    file = Path(dataset) / "split.json"
+def _fold_of_report(metrics: dict[str, Any]) -> dict[str, Any] | None:
+    """The split config a report evaluated: as ``afford evaluate`` recorded it, or (reports from before
+    it did) the dataset's ``split.json`` if its views.parquet is still the evaluated one; else None."""
+    ds = metrics.get("dataset", {})
+    if "split_config" in ds:
+        return ds["split_config"]
+    from afford.dataset.reader import views_hash
+
+    path = Path(str(ds.get("path", "")))
     try:
-        return json.loads(file.read_text(encoding="utf-8"))["config"]
+        if views_hash(path) != ds.get("views_sha256"):
+            return None  # re-split since: its split.json describes another split
+        return json.loads((path / "split.json").read_text(encoding="utf-8"))["config"]
     except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
         return None
 
 
 def _fold_check(metrics: list[dict[str, Any]], names: list[str]) -> dict[str, Any]:
     """What the evaluated datasets' ``split.json`` files say about the folds: one partition, each fold once."""
-    configs = [_fold_of_dataset(str(m.get("dataset", {}).get("path", ""))) for m in metrics]
+    configs = [_fold_of_report(m) for m in metrics]
     if any(c is None or not c.get("folds") for c in configs):
         missing = [n for n, c in zip(names, configs, strict=True) if c is None or not c.get("folds")]
         return {"checked": False, "note": "not every evaluated dataset records a fold of `afford split --folds` "
-                f"(no fold in the split.json of {', '.join(missing)}): that the test sets partition one map was not checked"}
+                f"(none recorded for {', '.join(missing)}): that the test sets partition one map was not checked"}
     same = ("by", "folds", "seed", "block_m", "buffer_m", "reverse", "val_fraction", "copy_of")
     keys = {tuple(str(c.get(k)) for k in same) for c in configs}
     if len(keys) > 1:
