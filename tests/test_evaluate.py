@@ -386,7 +386,7 @@ def test_a_task_without_known_test_labels_is_reported_not_evaluated(tmp_path, ru
     assert "no view of split 'test' has a known label" in res["skipped"]
     assert res["n_unknown"] == int((views["split"] == "test").sum())
     text = (tmp_path / "rep" / "report.md").read_text()
-    assert "| bike_lane | 0 | - | not evaluated |" in text and "Not evaluated: no view" in text
+    assert "| bike_lane | 0 | - | not evaluated (no view" in text and "Not evaluated: no view" in text
     assert compare_runs([tmp_path / "rep"]).splitlines()[2].endswith("| - |")
 
 

@@ -353,7 +353,7 @@ def _per_fold(task: str, metrics: list[dict[str, Any]], names: list[str]) -> lis
 
 def render_pooled(pooled: dict[str, Any]) -> str:
     """``report.md`` of a pooled cross-validation (``pooled`` as written to ``metrics.json``)."""
-    from afford.evaluate.report import _metric_label, _task_section, _verdict, fmt_ci, fmt_value
+    from afford.evaluate.report import _task_section, fmt_ci, fmt_value, summary_table
 
     level = f"{100 * float(pooled['config']['confidence']):g}%"
     fc = pooled["fold_check"]
@@ -384,23 +384,7 @@ def render_pooled(pooled: dict[str, Any]) -> str:
     for f in pooled["folds"]:
         for warning in overlap_warnings(f.get("training_overlap", [])):
             lines += ["", f"> **Training overlap** ({f['report']}): {warning}."]
-    lines += ["", "## Summary", "",
-              f"| affordance | n | primary metric | pooled model [{level} CI] | pooled baseline [{level} CI] "
-              "| beats baseline | folds beating their baseline |", "|---|---|---|---|---|---|---|"]
-    for task in TASK_NAMES:
-        res = pooled["tasks"].get(task)
-        if res is None:
-            continue
-        if "skipped" in res:
-            lines.append(f"| {task} | 0 | - | not evaluated ({res['skipped']}) | - | - | - |")
-            continue
-        p = res["primary_metric"]
-        m = res["metrics"][p]
-        verdict = f"not scoreable ({res['unscoreable']})" if "unscoreable" in res else _verdict(m)
-        scored = [f for f in res["per_fold"] if not f.get("skipped")]
-        wins = sum(f["beats_baseline"] for f in scored)
-        lines.append(f"| {task} | {res['n_evaluated']} | {_metric_label(p)} | {fmt_ci(m['model'], p)} "
-                     f"| {fmt_ci(m['baseline'], p)} | {verdict} | {wins} of {len(scored)} |")
+    lines += ["", "## Summary", "", *summary_table(pooled["tasks"], level, per_fold=True)]
     lines += ["", "Per fold (each report's own primary metric and interval):", "",
               "| affordance | " + " | ".join(f"fold {i}" for i in range(len(pooled["folds"]))) + " | mean ± sd over folds |",
               "|---" * (len(pooled["folds"]) + 2) + "|"]

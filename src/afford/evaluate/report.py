@@ -181,6 +181,37 @@ def _thresholds_text(metrics: dict, boot: dict) -> str:
     return f"{metrics.get('threshold_source', 'tuned on val')}: {values}"
 
 
+def summary_table(tasks: dict[str, Any], level: str, *, per_fold: bool = False) -> list[str]:
+    """The summary table of a report: per affordance n, primary metric, model and baseline, verdict.
+
+    ``per_fold`` (a pooled cross-validation): the values are the pooled ones, and a last column
+    counts the folds whose own interval beats their baseline.
+    """
+    pooled = "pooled " if per_fold else ""
+    extra = " folds beating their baseline |" if per_fold else ""
+    lines = [f"| affordance | n | primary metric | {pooled}model [{level} CI] | {pooled}baseline [{level} CI] "
+             f"| beats baseline |{extra}", "|---|---|---|---|---|---|" + ("---|" if per_fold else "")]
+    for task in TASK_NAMES:
+        res = tasks.get(task)
+        if res is None:
+            continue
+        wins = ""
+        if per_fold:
+            scored = [f for f in res.get("per_fold", []) if not f.get("skipped")]
+            wins = f" {sum(f['beats_baseline'] for f in scored)} of {len(scored)} |"
+        if "skipped" in res:
+            lines.append(f"| {task} | 0 | - | not evaluated ({res['skipped']}) | - | - |{wins}")
+            continue
+        p = res["primary_metric"]
+        m = res["metrics"][p]
+        verdict = f"not scoreable ({res['unscoreable']})" if "unscoreable" in res else _verdict(m)
+        if predictions_collapsed(res):
+            verdict += "; predictions collapsed"
+        lines.append(f"| {task} | {res['n_evaluated']} | {_metric_label(p)} | {fmt_ci(m['model'], p)} "
+                     f"| {fmt_ci(m['baseline'], p)} | {verdict} |{wins}")
+    return lines
+
+
 def render_report(metrics: dict[str, Any]) -> str:
     """The whole ``report.md`` for one evaluation (``metrics`` as written to ``metrics.json``)."""
     run, ds, boot = metrics["run"], metrics["dataset"], metrics["config"]
@@ -222,25 +253,7 @@ def render_report(metrics: dict[str, Any]) -> str:
         lines += ["> The run was trained on this same dataset (its views.parquet hash matches).", ""]
     for warning in overlap_warnings(metrics.get("training_overlap", [])):
         lines += [f"> **Training overlap**: {warning}.", ""]
-    lines += ["## Summary", "",
-              f"| affordance | n | primary metric | model [{level} CI] | baseline [{level} CI] | beats baseline |",
-              "|---|---|---|---|---|---|"]
-    for task in TASK_NAMES:
-        res = metrics["tasks"].get(task)
-        if res is None:
-            continue
-        if "skipped" in res:
-            lines.append(f"| {task} | 0 | - | not evaluated | - | - |")
-            continue
-        p = res["primary_metric"]
-        m = res["metrics"][p]
-        verdict = f"not scoreable ({res['unscoreable']})" if "unscoreable" in res else _verdict(m)
-        if predictions_collapsed(res):
-            verdict += "; predictions collapsed"
-        lines.append(
-            f"| {task} | {res['n_evaluated']} | {_metric_label(p)} | {fmt_ci(m['model'], p)} "
-            f"| {fmt_ci(m['baseline'], p)} | {verdict} |"
-        )
+    lines += ["## Summary", "", *summary_table(metrics["tasks"], level)]
     lines.append("")
     figures = metrics.get("figures", {})
     for fig in figures.get("overview", []):
