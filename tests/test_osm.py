@@ -230,6 +230,12 @@ def test_tag_values_the_wiki_documents():
     assert osm_tags.oneway({"oneway": "reversible", "highway": "motorway"}) == 0
     assert osm_tags.oneway({"oneway": "alternating", "junction": "roundabout"}) == 0
     assert osm_tags.oneway({"highway": "motorway"}) == 1
+    # the car's own oneway key is more specific than oneway (Helsinki has a way tagged like the first)
+    assert osm_tags.oneway({"oneway:motor_vehicle": "yes", "highway": "residential"}) == 1
+    assert osm_tags.oneway({"oneway": "yes", "oneway:motor_vehicle": "no"}) == 0
+    assert osm_tags.oneway({"oneway": "no", "oneway:vehicle": "-1"}) == -1
+    assert osm_tags.oneway({"oneway": "yes", "oneway:bicycle": "no"}) == 1  # a cyclists' exception, not a car's
+    assert osm_tags.oneway({"oneway:motor_vehicle": "destination", "oneway": "yes"}) == 1  # unknown value: next key
     assert osm_tags.parse_lanes("\u00b2") == osm_tags.LANES_UNPARSABLE  # isdigit() is true, int() refuses it
 
 

@@ -32,22 +32,29 @@ LANES_ZERO = -3
 LANES_REASON = {LANES_UNTAGGED: "untagged", LANES_UNPARSABLE: "unparsable", LANES_ZERO: "zero"}
 
 
-def oneway(tags: Mapping[str, str]) -> int:
-    """Legal direction: +1 along the node order only, -1 against it only, 0 both ways.
+#: oneway keys for cars, most specific first: the first one with a known value decides (OSM wiki
+#: "Key:oneway": ``oneway:motor_vehicle`` and ``oneway:vehicle`` refine ``oneway`` by transport mode).
+ONEWAY_KEYS = ("oneway:motor_vehicle", "oneway:vehicle", "oneway")
 
-    ``oneway=yes|true|1`` is +1 and ``oneway=-1`` (or ``reverse``) is -1;
-    ``junction=roundabout`` and ``highway=motorway`` imply +1 unless an explicit
-    ``oneway=no`` overrides them. Time-dependent values (``reversible``,
-    ``alternating``) count as two-way, also where the road would imply one-way
-    (reversible express lanes are mostly motorways).
+
+def oneway(tags: Mapping[str, str]) -> int:
+    """Legal direction for a car: +1 along the node order only, -1 against it only, 0 both ways.
+
+    The most specific of ``oneway:motor_vehicle``, ``oneway:vehicle`` and ``oneway`` with a known value
+    decides (a road tagged ``oneway:motor_vehicle=yes`` is one-way for cars however ``oneway`` reads;
+    ``oneway:bicycle`` and ``oneway:psv`` are other vehicles' and ignored). ``yes|true|1`` is +1 and
+    ``-1`` (or ``reverse``) is -1; ``junction=roundabout`` and ``highway=motorway`` imply +1 unless an
+    explicit ``no`` overrides them. Time-dependent values (``reversible``, ``alternating``) count as
+    two-way, also where the road would imply one-way (reversible express lanes are mostly motorways).
     """
-    value = tags.get("oneway", "").strip().lower()
-    if value in ONEWAY_FORWARD:
-        return 1
-    if value in ONEWAY_REVERSE:
-        return -1
-    if value in ONEWAY_NO or value in ONEWAY_TIMED:
-        return 0
+    for key in ONEWAY_KEYS:
+        value = tags.get(key, "").strip().lower()
+        if value in ONEWAY_FORWARD:
+            return 1
+        if value in ONEWAY_REVERSE:
+            return -1
+        if value in ONEWAY_NO or value in ONEWAY_TIMED:
+            return 0
     if tags.get("junction", "") in ONEWAY_JUNCTIONS or tags.get("highway", "") in ONEWAY_HIGHWAYS:
         return 1
     return 0
