@@ -229,3 +229,12 @@ def test_cli_pool_folds(folds, tmp_path, capsys):
     assert "heading_angle: mae_deg model" in err and "report:" in err
     assert main(["pool-folds", str(reports[0]), "--out", str(tmp_path / "x")]) != 0
     assert "at least two folds" in capsys.readouterr().err
+
+
+def test_folds_figure_takes_a_value_outside_its_percentile_interval(tmp_path):
+    # a percentile interval need not contain the point estimate (small, skewed folds): no negative whisker
+    from afford.evaluate.figures import folds_forest
+
+    path = folds_forest([("IA: balanced accuracy", [("fold 0", 0.5, [0.55, 0.7], 0.5), ("pooled", 0.6, [0.5, 0.58], 0.5)])],
+                        tmp_path / "folds.png", title="per fold and pooled")
+    assert path.stat().st_size > 1000

@@ -196,7 +196,8 @@ def folds_forest(
         ys = np.arange(len(rows))[::-1]
         for y, (_label, value, ci, base) in zip(ys, rows, strict=True):
             if value is not None:
-                err = None if ci is None else [[value - ci[0]], [ci[1] - value]]
+                # a percentile interval need not hold the point estimate: no negative whisker
+                err = None if ci is None else [[max(value - ci[0], 0.0)], [max(ci[1] - value, 0.0)]]
                 ax.errorbar([value], [y], xerr=err, fmt="o", ms=4, color=_COLORS["model"], capsize=2)
             if base is not None:
                 ax.plot([base], [y], marker="|", ms=12, mew=2, color=_COLORS["baseline"], ls="none")
