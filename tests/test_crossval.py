@@ -238,3 +238,12 @@ def test_folds_figure_takes_a_value_outside_its_percentile_interval(tmp_path):
     path = folds_forest([("IA: balanced accuracy", [("fold 0", 0.5, [0.55, 0.7], 0.5), ("pooled", 0.6, [0.5, 0.58], 0.5)])],
                         tmp_path / "folds.png", title="per fold and pooled")
     assert path.stat().st_size > 1000
+
+
+def test_pooling_into_one_of_its_reports_is_refused(folds, tmp_path):
+    _, reports = folds
+    copies = [shutil.copytree(r, tmp_path / f"r{i}") for i, r in enumerate(reports)]
+    before = (copies[0] / "metrics.json").read_bytes()
+    with pytest.raises(InputError, match="--out names one of the reports"):
+        pool_folds(copies, out=copies[0], config=PoolConfig(n_resamples=1000))
+    assert (copies[0] / "metrics.json").read_bytes() == before  # the fold's own report is left as it was

@@ -210,6 +210,9 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
         raise InputError("pool-folds needs the reports of at least two folds")
     if len({p.resolve() for p in paths}) < len(paths):
         raise InputError("a report is named twice")
+    if out.resolve() in {p.resolve() for p in paths}:
+        raise InputError("--out names one of the reports: pooling would overwrite that fold's report; "
+                         "choose a folder of its own", path=out)
     loaded = [_read_report(p) for p in paths]
     metrics = [m for m, _ in loaded]
     names = [p.name for p in paths]
