@@ -247,3 +247,16 @@ def test_pooling_into_one_of_its_reports_is_refused(folds, tmp_path):
     with pytest.raises(InputError, match="--out names one of the reports"):
         pool_folds(copies, out=copies[0], config=PoolConfig(n_resamples=1000))
     assert (copies[0] / "metrics.json").read_bytes() == before  # the fold's own report is left as it was
+
+
+def test_reports_with_one_folder_name_stay_apart(folds, tmp_path):
+    # runs/f0/eval, runs/f1/eval: the folds must not be told apart by the last path part alone
+    _, reports = folds
+    a, b = shutil.copytree(reports[0], tmp_path / "a" / "rep"), shutil.copytree(reports[1], tmp_path / "b" / "rep")
+    preds = pd.read_parquet(b / "predictions.parquet")
+    preds.drop(columns=["heading_angle_true", "heading_angle_pred"]).to_parquet(b / "predictions.parquet", index=False)
+    pooled = pool_folds([a, b], out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    table = pd.read_parquet(tmp_path / "cv" / "predictions.parquet")
+    assert table["fold"].nunique() == 2
+    assert len({f["fold"] for f in pooled["tasks"]["wrong_way"]["per_fold"]}) == 2
+    assert "skipped" in pooled["tasks"]["heading_angle"] and str(b) in pooled["tasks"]["heading_angle"]["skipped"]

@@ -216,6 +216,8 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     loaded = [_read_report(p) for p in paths]
     metrics = [m for m, _ in loaded]
     names = [p.name for p in paths]
+    if len(set(names)) < len(names):  # runs/f0/eval, runs/f1/eval: the folder names alone do not tell them apart
+        names = [str(p) for p in paths]
     split = {m.get("split") for m in metrics}
     if len(split) > 1:
         raise InputError(f"the reports score different splits ({', '.join(sorted(map(str, split)))}); pool one split")
@@ -248,8 +250,8 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     for task in tasks:
         info = BY_NAME[task]
         per_fold = _per_fold(task, metrics, names)
-        missing = [n for n, m in zip(names, metrics, strict=True)
-                   if task not in m["tasks"] or "skipped" in m["tasks"][task] or f"{task}_true" not in loaded[names.index(n)][1]]
+        missing = [n for n, (m, p) in zip(names, loaded, strict=True)
+                   if task not in m["tasks"] or "skipped" in m["tasks"][task] or f"{task}_true" not in p]
         if missing:
             results[task] = {"task": task, "skipped": f"not evaluated in {', '.join(missing)}", "n_evaluated": 0,
                              "per_fold": per_fold}
