@@ -260,3 +260,13 @@ def test_reports_with_one_folder_name_stay_apart(folds, tmp_path):
     assert table["fold"].nunique() == 2
     assert len({f["fold"] for f in pooled["tasks"]["wrong_way"]["per_fold"]}) == 2
     assert "skipped" in pooled["tasks"]["heading_angle"] and str(b) in pooled["tasks"]["heading_angle"]["skipped"]
+
+
+def test_a_report_without_a_tasks_prediction_column_leaves_that_task_out(folds, tmp_path):
+    _, reports = folds
+    a, b = shutil.copytree(reports[0], tmp_path / "r0"), shutil.copytree(reports[1], tmp_path / "r1")
+    for r, named in ((a, "in r0"), (b, "in r0, r1")):  # in one report, then in every report
+        preds = pd.read_parquet(r / "predictions.parquet")
+        preds.drop(columns=["heading_angle_pred"]).to_parquet(r / "predictions.parquet", index=False)
+        res = pool_folds([a, b], out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))["tasks"]["heading_angle"]
+        assert res.get("skipped", "").endswith(named)

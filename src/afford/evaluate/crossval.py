@@ -251,7 +251,7 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
         info = BY_NAME[task]
         per_fold = _per_fold(task, metrics, names)
         missing = [n for n, (m, p) in zip(names, loaded, strict=True)
-                   if task not in m["tasks"] or "skipped" in m["tasks"][task] or f"{task}_true" not in p]
+                   if task not in m["tasks"] or "skipped" in m["tasks"][task] or not {f"{task}_true", f"{task}_pred"} <= set(p.columns)]
         if missing:
             results[task] = {"task": task, "skipped": f"not evaluated in {', '.join(missing)}", "n_evaluated": 0,
                              "per_fold": per_fold}
