@@ -270,3 +270,22 @@ def test_a_report_without_a_tasks_prediction_column_leaves_that_task_out(folds, 
         preds.drop(columns=["heading_angle_pred"]).to_parquet(r / "predictions.parquet", index=False)
         res = pool_folds([a, b], out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))["tasks"]["heading_angle"]
         assert res.get("skipped", "").endswith(named)
+
+
+def test_pooled_rows_are_the_rows_each_fold_evaluated(folds, tmp_path):
+    # predictions.parquet holds a view's label as the dataset has it: a distance where no intersection lies
+    # ahead (a hand-made dataset) was not evaluated by its fold and must not be pooled either
+    _, reports = folds
+    copies = [shutil.copytree(r, tmp_path / f"r{i}") for i, r in enumerate(reports)]
+    for r in copies:
+        preds = pd.read_parquet(r / "predictions.parquet")
+        preds.loc[preds["intersection_ahead_true"] == 0, "distance_to_intersection_true"] = 10.0
+        preds.to_parquet(r / "predictions.parquet", index=False)
+    res = pool_folds(copies, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))["tasks"]["distance_to_intersection"]
+    assert res["n_evaluated"] == sum(f["n"] for f in res["per_fold"])
+    # a predictions.parquet that does not hold the rows its metrics.json scored is refused by name
+    preds = pd.read_parquet(copies[1] / "predictions.parquet")
+    preds.loc[preds.index[:3], "heading_angle_true"] = np.nan
+    preds.to_parquet(copies[1] / "predictions.parquet", index=False)
+    with pytest.raises(InputError, match=r"r1: predictions.parquet holds \d+ labelled heading_angle rows"):
+        pool_folds(copies, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))

@@ -258,6 +258,13 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
             continue
         true_all = table[f"{task}_true"].to_numpy(np.float64, na_value=np.nan)
         mask = np.isfinite(true_all)
+        if task == "distance_to_intersection" and "intersection_ahead_true" in table.columns:
+            mask &= table["intersection_ahead_true"].to_numpy(np.float64, na_value=np.nan) == 1  # as task_rows
+        for i, (name, m) in enumerate(zip(names, metrics, strict=True)):  # the rows each fold scored, no others
+            have, scored = int((mask & (fold_idx == i)).sum()), m["tasks"][task].get("n_evaluated")
+            if have != scored:
+                raise InputError(f"{name}: predictions.parquet holds {have} labelled {task} rows, its metrics.json "
+                                 f"evaluated {scored}; evaluate that fold again")
         if not mask.any():
             results[task] = {"task": task, "skipped": "no view has a known label", "n_evaluated": 0, "per_fold": per_fold}
             continue
