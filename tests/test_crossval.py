@@ -289,3 +289,17 @@ def test_pooled_rows_are_the_rows_each_fold_evaluated(folds, tmp_path):
     preds.to_parquet(copies[1] / "predictions.parquet", index=False)
     with pytest.raises(InputError, match=r"r1: predictions.parquet holds \d+ labelled heading_angle rows"):
         pool_folds(copies, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+
+
+def test_per_fold_intervals_of_another_level_are_labelled(folds, tmp_path):
+    # each fold's interval (and ✓) is the report's own: at its own level, which need not be the pooled one
+    _, reports = folds
+    a = shutil.copytree(reports[0], tmp_path / "r0")
+    b = _edited_copy(reports[1], tmp_path / "r1", lambda m: m["config"].update(confidence=0.8))
+    pooled = pool_folds([a, b], out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    assert [f["confidence"] for f in pooled["folds"]] == [0.95, 0.8]
+    text = (tmp_path / "cv" / "report.md").read_text()
+    assert "| fold 0 (95% CI) | fold 1 (80% CI) |" in text
+    same = pool_folds([a, shutil.copytree(reports[1], tmp_path / "s1")], out=tmp_path / "cv2",
+                      config=PoolConfig(n_resamples=1000))
+    assert "| fold 0 | fold 1 |" in (tmp_path / "cv2" / "report.md").read_text() and same["folds"][1]["confidence"] == 0.95

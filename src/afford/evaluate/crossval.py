@@ -301,6 +301,7 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
                    "views_sha256": m["dataset"].get("views_sha256"), "n_views": int((fold_idx == i).sum()),
                    "n_panoramas": int(table.loc[fold_idx == i, "pano_id"].nunique()) if key == "pano_id" else None,
                    "epoch": m["run"].get("epoch"), "thresholds": m.get("thresholds", {}),
+                   "confidence": m.get("config", {}).get("confidence"),  # of the report's own intervals
                    "training_overlap": m.get("training_overlap", [])}
                   for i, (p, m) in enumerate(zip(paths, metrics, strict=True))],
         "fold_check": folds_info,
@@ -397,8 +398,12 @@ def render_pooled(pooled: dict[str, Any]) -> str:
         for warning in overlap_warnings(f.get("training_overlap", [])):
             lines += ["", f"> **Training overlap** ({f['report']}): {warning}."]
     lines += ["", "## Summary", "", *summary_table(pooled["tasks"], level, per_fold=True)]
+    own = [f.get("confidence") for f in pooled["folds"]]
+    other_level = any(c is None or not math.isclose(float(c), float(pooled["config"]["confidence"])) for c in own)
+    heads = [f"fold {i}" + ((f" ({100 * float(c):g}% CI)" if c is not None else " (CI level unknown)") if other_level else "")
+             for i, c in enumerate(own)]
     lines += ["", "Per fold (each report's own primary metric and interval):", "",
-              "| affordance | " + " | ".join(f"fold {i}" for i in range(len(pooled["folds"]))) + " | mean ± sd over folds |",
+              "| affordance | " + " | ".join(heads) + " | mean ± sd over folds |",
               "|---" * (len(pooled["folds"]) + 2) + "|"]
     for task in TASK_NAMES:
         res = pooled["tasks"].get(task)
