@@ -303,3 +303,12 @@ def test_per_fold_intervals_of_another_level_are_labelled(folds, tmp_path):
     same = pool_folds([a, shutil.copytree(reports[1], tmp_path / "s1")], out=tmp_path / "cv2",
                       config=PoolConfig(n_resamples=1000))
     assert "| fold 0 | fold 1 |" in (tmp_path / "cv2" / "report.md").read_text() and same["folds"][1]["confidence"] == 0.95
+
+
+def test_folds_are_labelled_by_their_split_fold_not_the_argument_order(folds, tmp_path):
+    _, reports = folds
+    pooled = pool_folds([reports[1], reports[0]], out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    assert [f["fold"] for f in pooled["folds"]] == [1, 0]
+    text = (tmp_path / "cv" / "report.md").read_text()
+    assert f"| 1 | `{reports[1]}` |" in text and f"| 0 | `{reports[0]}` |" in text
+    assert "| affordance | fold 1 | fold 0 | mean ± sd over folds |" in text

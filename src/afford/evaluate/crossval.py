@@ -162,6 +162,7 @@ def _fold_check(metrics: list[dict[str, Any]], names: list[str]) -> dict[str, An
         raise InputError(f"fold(s) {dup} appear in more than one report")
     k = int(configs[0]["folds"])
     return {"checked": True, "folds": k, "present": sorted(folds), "missing": sorted(set(range(k)) - set(folds)),
+            "of_report": folds,
             "by": configs[0].get("by"), "buffer_m": configs[0].get("buffer_m"), "copy_of": configs[0].get("copy_of")}
 
 
@@ -283,7 +284,10 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     # the package imports this module, so its figure helper is imported here, not at the top
     from afford.evaluate import _overview_figure
 
-    figures = {"overview": _overview_figure(results, fig_dir, human=False), "folds": _folds_figure(results, fig_dir)}
+    # a report's label: its fold of the split where recorded (reports may be named in any order), else its place
+    fold_no = folds_info["of_report"] if folds_info["checked"] else list(range(len(paths)))
+    figures = {"overview": _overview_figure(results, fig_dir, human=False),
+               "folds": _folds_figure(results, fig_dir, fold_no)}
     digest = hashlib.sha256("".join(sorted(str(m["dataset"].get("views_sha256", "")) for m in metrics)).encode()).hexdigest()
     level = config.confidence
     pooled = {
@@ -297,7 +301,7 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
                 "input_size": sorted({m["run"].get("input_size") for m in metrics}, key=str)},
         "dataset": {"path": ", ".join(str(m["dataset"].get("path")) for m in metrics), "views_sha256": digest,
                     "n_split_labelled": len(table), "n_panoramas": int(table["pano_id"].nunique()) if key == "pano_id" else None},
-        "folds": [{"report": str(p), "run": m["run"].get("path"), "dataset": m["dataset"].get("path"),
+        "folds": [{"fold": fold_no[i], "report": str(p), "run": m["run"].get("path"), "dataset": m["dataset"].get("path"),
                    "views_sha256": m["dataset"].get("views_sha256"), "n_views": int((fold_idx == i).sum()),
                    "n_panoramas": int(table.loc[fold_idx == i, "pano_id"].nunique()) if key == "pano_id" else None,
                    "epoch": m["run"].get("epoch"), "thresholds": m.get("thresholds", {}),
@@ -321,8 +325,9 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     return pooled
 
 
-def _folds_figure(results: dict[str, Any], fig_dir: Path) -> list[str]:
-    """``figures/folds.png``: per affordance, each fold's primary metric beside its baseline, and the pooled one."""
+def _folds_figure(results: dict[str, Any], fig_dir: Path, fold_no: list[int]) -> list[str]:
+    """``figures/folds.png``: per affordance, each fold's primary metric beside its baseline, and the pooled one
+    (``fold_no``: each report's fold number, in report order)."""
     from afford.evaluate import figures as F
     from afford.evaluate.metrics import METRICS
 
@@ -334,7 +339,7 @@ def _folds_figure(results: dict[str, Any], fig_dir: Path) -> list[str]:
         p = res["primary_metric"]
         rows = [(f"fold {i}", None, None, None) if f.get("skipped") else
                 (f"fold {i}", f["model"]["value"], f["model"].get("ci"), f["baseline"]["value"])
-                for i, f in enumerate(res["per_fold"])]
+                for i, f in zip(fold_no, res["per_fold"], strict=True)]
         m = res["metrics"][p]
         rows.append(("pooled", m["model"]["value"], m["model"]["ci"], m["baseline"]["value"]))
         unit = f" ({METRICS[p].unit})" if METRICS[p].unit else ""
@@ -391,7 +396,7 @@ def render_pooled(pooled: dict[str, Any]) -> str:
         f"- afford {pooled['afford_version']}", "",
         "| fold | report | run | views | panoramas | checkpoint epoch |", "|---|---|---|---|---|---|"]
     for i, f in enumerate(pooled["folds"]):
-        lines.append(f"| {i} | `{f['report']}` | `{f['run']}` | {f['n_views']} | {f['n_panoramas'] or '-'} | {f['epoch']} |")
+        lines.append(f"| {f.get('fold', i)} | `{f['report']}` | `{f['run']}` | {f['n_views']} | {f['n_panoramas'] or '-'} | {f['epoch']} |")
     from afford.evaluate.overlap import overlap_warnings
 
     for f in pooled["folds"]:
@@ -400,8 +405,9 @@ def render_pooled(pooled: dict[str, Any]) -> str:
     lines += ["", "## Summary", "", *summary_table(pooled["tasks"], level, per_fold=True)]
     own = [f.get("confidence") for f in pooled["folds"]]
     other_level = any(c is None or not math.isclose(float(c), float(pooled["config"]["confidence"])) for c in own)
-    heads = [f"fold {i}" + ((f" ({100 * float(c):g}% CI)" if c is not None else " (CI level unknown)") if other_level else "")
-             for i, c in enumerate(own)]
+    heads = [f"fold {f.get('fold', i)}" + ((f" ({100 * float(c):g}% CI)" if c is not None else " (CI level unknown)")
+                                           if other_level else "")
+             for i, (f, c) in enumerate(zip(pooled["folds"], own, strict=True))]
     lines += ["", "Per fold (each report's own primary metric and interval):", "",
               "| affordance | " + " | ".join(heads) + " | mean ± sd over folds |",
               "|---" * (len(pooled["folds"]) + 2) + "|"]
