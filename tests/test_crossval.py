@@ -312,3 +312,13 @@ def test_folds_are_labelled_by_their_split_fold_not_the_argument_order(folds, tm
     text = (tmp_path / "cv" / "report.md").read_text()
     assert f"| 1 | `{reports[1]}` |" in text and f"| 0 | `{reports[0]}` |" in text
     assert "| affordance | fold 1 | fold 0 | mean ± sd over folds |" in text
+
+
+def test_split_into_a_file_names_the_into_option(tmp_path, capsys):
+    ds = make_toy_dataset(tmp_path / "ds", 30, seed=3, size=32)
+    (tmp_path / "f0").write_text("not a folder")
+    with pytest.raises(InputError, match="--into names a file"):
+        split_dataset(ds, SplitConfig(folds=2, fold=0, buffer_m=0), into=tmp_path / "f0")
+    assert main(["split", str(ds), "--folds", "2", "--into", str(tmp_path / "f0" / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--into cannot be created below" in err

@@ -88,12 +88,12 @@ def file_above(path: str | Path) -> Path | None:
     return None
 
 
-def check_out_dir(out: str | Path) -> Path:
-    """``out`` as a Path, or :class:`InputError` when it, or the nearest existing path above it, is a
-    file (so it cannot become a folder); cheap, so callers check before any work."""
+def check_out_dir(out: str | Path, *, option: str = "--out") -> Path:
+    """``out`` as a Path, or :class:`InputError` (naming ``option``) when it, or the nearest existing path
+    above it, is a file (so it cannot become a folder); cheap, so callers check before any work."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise InputError("--out names a file, not a folder", path=out)
+        raise InputError(f"{option} names a file, not a folder", path=out)
     if (blocker := file_above(out)) is not None:
-        raise InputError(f"--out cannot be created below {blocker}: it is a file, not a folder", path=out)
+        raise InputError(f"{option} cannot be created below {blocker}: it is a file, not a folder", path=out)
     return out

@@ -355,7 +355,7 @@ def _light_copy(root: Path, into: Path) -> Path:
     """``into`` made (or found) as a split copy of dataset ``root``: ``images`` linked, ``dataset.json`` copied."""
     from afford._io import check_out_dir
 
-    check_out_dir(into)
+    check_out_dir(into, option="--into")
     images = (root / "images").resolve()
     link = into / "images"
     if into.resolve() == root.resolve():
