@@ -322,3 +322,12 @@ def test_split_into_a_file_names_the_into_option(tmp_path, capsys):
     assert main(["split", str(ds), "--folds", "2", "--into", str(tmp_path / "f0" / "x")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--into cannot be created below" in err
+
+
+def test_split_into_again_after_a_crash_before_the_images_link(tmp_path):
+    # a crash between making the link's temporary name and renaming it left only that behind
+    ds = make_toy_dataset(tmp_path / "ds", 30, seed=3, size=32)
+    (tmp_path / "f0").mkdir()
+    (tmp_path / "f0" / ".images.link.tmp").symlink_to((ds / "images").resolve(), target_is_directory=True)
+    split_dataset(ds, SplitConfig(folds=2, fold=0, buffer_m=0), into=tmp_path / "f0")
+    assert (tmp_path / "f0" / "images").is_symlink() and not (tmp_path / "f0" / ".images.link.tmp").exists()

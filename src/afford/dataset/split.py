@@ -360,16 +360,16 @@ def _light_copy(root: Path, into: Path) -> Path:
     link = into / "images"
     if into.resolve() == root.resolve():
         raise InputError("--into names the dataset itself; leave it out to split the dataset in place", path=into)
-    if into.exists() and any(into.iterdir()):
+    link_tmp = into / ".images.link.tmp"
+    if into.exists() and any(p != link_tmp for p in into.iterdir()):  # the link's temporary alone: a crash made it
         if not (link.is_symlink() and link.resolve() == images):
             raise InputError(f"exists and is not a split copy of {root} (its images/ would be a link to "
                              f"{images}); choose an empty or new folder", path=into)
     else:
         into.mkdir(parents=True, exist_ok=True)
-        tmp = into / ".images.link.tmp"
-        tmp.unlink(missing_ok=True)
-        tmp.symlink_to(images, target_is_directory=True)
-        tmp.rename(link)  # atomic: a copy has its images link or nothing
+        link_tmp.unlink(missing_ok=True)
+        link_tmp.symlink_to(images, target_is_directory=True)
+        link_tmp.rename(link)  # atomic: a copy has its images link or nothing
     if (root / "dataset.json").is_file():
         with atomic_path(into / "dataset.json") as tmp:
             shutil.copyfile(root / "dataset.json", tmp)
