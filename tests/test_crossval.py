@@ -331,3 +331,20 @@ def test_split_into_again_after_a_crash_before_the_images_link(tmp_path):
     (tmp_path / "f0" / ".images.link.tmp").symlink_to((ds / "images").resolve(), target_is_directory=True)
     split_dataset(ds, SplitConfig(folds=2, fold=0, buffer_m=0), into=tmp_path / "f0")
     assert (tmp_path / "f0" / "images").is_symlink() and not (tmp_path / "f0" / ".images.link.tmp").exists()
+
+
+def test_a_one_class_folds_number_is_left_out_of_the_mean_over_folds(folds, tmp_path):
+    # a fold whose views all hold one class scores nothing (its balanced accuracy is that class's recall)
+    _, reports = folds
+
+    def one_class(m):
+        m["tasks"]["wrong_way"]["unscoreable"] = "every evaluated view is class 0: the split cannot score this task"
+        m["tasks"]["wrong_way"]["metrics"]["balanced_accuracy"]["model"]["value"] = 1.0
+
+    a = shutil.copytree(reports[0], tmp_path / "r0")
+    b = _edited_copy(reports[1], tmp_path / "r1", one_class)
+    pooled = pool_folds([a, b], out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    row = next(line for line in (tmp_path / "cv" / "report.md").read_text().splitlines() if line.startswith("| wrong_way |")
+               and "(one class)" in line)
+    assert row.endswith("| - |")  # one scoreable fold: no mean ± sd
+    assert pooled["tasks"]["wrong_way"]["per_fold"][1]["unscoreable"]

@@ -338,6 +338,7 @@ def _folds_figure(results: dict[str, Any], fig_dir: Path, fold_no: list[int]) ->
             continue
         p = res["primary_metric"]
         rows = [(f"fold {i}", None, None, None) if f.get("skipped") else
+                (f"fold {i} (one class)", None, None, None) if f.get("unscoreable") else
                 (f"fold {i}", f["model"]["value"], f["model"].get("ci"), f["baseline"]["value"])
                 for i, f in zip(fold_no, res["per_fold"], strict=True)]
         m = res["metrics"][p]
@@ -421,7 +422,8 @@ def render_pooled(pooled: dict[str, Any]) -> str:
             if f.get("skipped"):
                 cells.append("-")
                 continue
-            values.append(f["model"]["value"])
+            if not f["unscoreable"]:  # a fold of one class scores nothing: not in the mean over folds
+                values.append(f["model"]["value"])
             cells.append(f"{fmt_ci(f['model'], p)} vs {fmt_value(f['baseline']['value'], p)}"
                          + (" ✓" if f["beats_baseline"] else "") + (" (one class)" if f["unscoreable"] else ""))
         finite = [v for v in values if v is not None and math.isfinite(v)]
