@@ -63,6 +63,10 @@ def test_bad_fold_settings_are_refused(kwargs):
         SplitConfig(**kwargs)
 
 
+def test_the_unused_test_fraction_does_not_limit_the_folds():
+    assert SplitConfig(folds=5, test_fraction=0.95, val_fraction=0.1).test_share == 0.2
+
+
 def test_too_few_blocks_for_the_folds_is_one_clear_error():
     lat, lon = _grid(50)
     with pytest.raises(InputError, match="too few for 8 folds"):
@@ -347,4 +351,7 @@ def test_a_one_class_folds_number_is_left_out_of_the_mean_over_folds(folds, tmp_
     row = next(line for line in (tmp_path / "cv" / "report.md").read_text().splitlines() if line.startswith("| wrong_way |")
                and "(one class)" in line)
     assert row.endswith("| - |")  # one scoreable fold: no mean ± sd
+    summary = next(line for line in (tmp_path / "cv" / "report.md").read_text().splitlines()
+                   if line.startswith("| wrong_way |") and "balanced accuracy" in line)
+    assert summary.endswith(" of 1 |")  # folds beating their baseline: of the folds that could score it
     assert pooled["tasks"]["wrong_way"]["per_fold"][1]["unscoreable"]

@@ -65,8 +65,8 @@ class SplitConfig:
         ``test_fraction`` is then unused (the test share is 1/K). Val is ``val_fraction`` of the
         panoramas taken from the rest: for strips the panoramas next to the test strip (west, or east
         of the western-most strip), so train keeps the far side; for blocks, whole blocks. Running
-        ``fold`` = 0 .. K-1 with one seed puts every panorama on the test side exactly once (but those
-        a buffer removes), which :func:`afford.evaluate.pool_folds` scores as one test set. With
+        ``fold`` = 0 .. K-1 with one seed puts every panorama on the test side exactly once (the
+        buffer never removes a test panorama: test has the highest priority), which :func:`afford.evaluate.pool_folds` scores as one test set. With
         ``longitude`` and K = 5, fold 0 is the default split's test strip.
     """
 
@@ -83,7 +83,7 @@ class SplitConfig:
     def __post_init__(self) -> None:
         if self.by not in ("longitude", "latitude", "block", "random"):
             raise InputError(f"unknown split method {self.by!r}; use longitude, latitude, block or random")
-        if not (0 <= self.test_fraction < 1 and 0 <= self.val_fraction < 1 and self.test_fraction + self.val_fraction < 1):
+        if not (0 <= self.test_fraction < 1 and 0 <= self.val_fraction < 1 and (self.folds or self.test_fraction + self.val_fraction < 1)):
             raise InputError(f"fractions must be in [0, 1) and sum below 1, got test {self.test_fraction}, val {self.val_fraction}")
         if not (0 <= self.buffer_m < math.inf and 0 < self.block_m < math.inf):  # NaN fails too
             raise InputError("buffer_m must be >= 0 and block_m > 0 (finite), got "

@@ -185,7 +185,8 @@ def summary_table(tasks: dict[str, Any], level: str, *, per_fold: bool = False) 
     """The summary table of a report: per affordance n, primary metric, model and baseline, verdict.
 
     ``per_fold`` (a pooled cross-validation): the values are the pooled ones, and a last column
-    counts the folds whose own interval beats their baseline.
+    counts the folds whose own interval beats their baseline, of those that could score the task
+    (a fold whose views all hold one class cannot).
     """
     pooled = "pooled " if per_fold else ""
     extra = " folds beating their baseline |" if per_fold else ""
@@ -197,7 +198,7 @@ def summary_table(tasks: dict[str, Any], level: str, *, per_fold: bool = False) 
             continue
         wins = ""
         if per_fold:
-            scored = [f for f in res.get("per_fold", []) if not f.get("skipped")]
+            scored = [f for f in res.get("per_fold", []) if not f.get("skipped") and not f.get("unscoreable")]
             wins = f" {sum(f['beats_baseline'] for f in scored)} of {len(scored)} |"
         if "skipped" in res:
             lines.append(f"| {task} | 0 | - | not evaluated ({res['skipped']}) | - | - |{wins}")
