@@ -33,6 +33,7 @@ def register(app: typer.Typer) -> None:
 
         from afford.evaluate import EvaluateConfig, command_line
         from afford.evaluate import evaluate as run_evaluate
+
         config = EvaluateConfig(split=split, which=which, n_resamples=resamples, seed=seed, confidence=confidence,
                                 cluster=cluster, threshold=_parse_threshold(threshold), batch_size=batch_size, n_examples=examples,
                                 figures=figures)  # type: ignore[arg-type]

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 import shapely
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path, write_json_atomic
+from afford._io import atomic_path, check_out_dir, write_json_atomic
 from afford.dataset.reader import read_parquet_file
 from afford.geo import LocalFrame
 
@@ -66,8 +66,9 @@ class SplitConfig:
         panoramas taken from the rest: for strips the panoramas next to the test strip (west, or east
         of the western-most strip), so train keeps the far side; for blocks, whole blocks. Running
         ``fold`` = 0 .. K-1 with one seed puts every panorama on the test side exactly once (the
-        buffer never removes a test panorama: test has the highest priority), which :func:`afford.evaluate.pool_folds` scores as one test set. With
-        ``longitude`` and K = 5, fold 0 is the default split's test strip.
+        buffer never removes a test panorama: test has the highest priority), which
+        :func:`afford.evaluate.pool_folds` scores as one test set. With ``longitude`` and K = 5,
+        fold 0 is the default split's test strip.
     """
 
     by: SplitBy = "longitude"
@@ -344,17 +345,20 @@ def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig(), 
     root = Path(dataset_dir)
     path, views, panos = _read_panoramas(root)
     sides = pd.Series(assign_splits(panos["lat"].to_numpy(), panos["lon"].to_numpy(), config), index=panos.index)
-    record = asdict(config)
+    return _write_split_to(root, path, views, sides, asdict(config), into)
+
+
+def _write_split_to(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, config: dict,
+                    into: str | Path | None) -> dict[str, dict]:
+    """:func:`_write_split` into ``root`` itself, or into a light copy of it at ``into`` (recording ``copy_of``)."""
     if into is None:
-        return _write_split(root, path, views, sides, record)
+        return _write_split(root, path, views, sides, config)
     target = _light_copy(root, Path(into))
-    return _write_split(target, target / "views.parquet", views, sides, {**record, "copy_of": str(root.resolve())})
+    return _write_split(target, target / "views.parquet", views, sides, {**config, "copy_of": str(root.resolve())})
 
 
 def _light_copy(root: Path, into: Path) -> Path:
     """``into`` made (or found) as a split copy of dataset ``root``: ``images`` linked, ``dataset.json`` copied."""
-    from afford._io import check_out_dir
-
     check_out_dir(into, option="--into")
     images = (root / "images").resolve()
     link = into / "images"
@@ -376,7 +380,7 @@ def _light_copy(root: Path, into: Path) -> Path:
     return into
 
 
-def _read_split_config(path: Path) -> dict | None:
+def read_split_config(path: Path) -> dict | None:
     """The ``config`` of a ``split.json``; a corrupt one is an :class:`InputError` naming it."""
     try:
         return json.loads(path.read_text(encoding="utf-8"))["config"]
@@ -410,9 +414,6 @@ def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffe
     sides = pd.Series(assign_splits_like(panos["lat"].to_numpy(), panos["lon"].to_numpy(), ref["lat"].to_numpy(),
                                          ref["lon"].to_numpy(), ref_sides, buffer_m), index=panos.index)  # fmt: skip
     ref_json = ref_root / "split.json"
-    ref_config = _read_split_config(ref_json) if ref_json.is_file() else None
+    ref_config = read_split_config(ref_json) if ref_json.is_file() else None
     config = {"by": "like", "like": str(ref_root.resolve()), "buffer_m": buffer_m, "reference_config": ref_config}
-    if into is None:
-        return _write_split(root, path, views, sides, config)
-    target = _light_copy(root, Path(into))
-    return _write_split(target, target / "views.parquet", views, sides, {**config, "copy_of": str(root.resolve())})
+    return _write_split_to(root, path, views, sides, config, into)

@@ -501,10 +501,12 @@ def command_line(
 
 
 def _split_config(dataset: Path) -> dict[str, Any] | None:
-    """The ``config`` of ``dataset/split.json`` as it is now (the split evaluated), or None without one."""
+    """The ``config`` of ``dataset/split.json`` as it is now (the split evaluated), or None without a readable one."""
+    from afford.dataset.split import read_split_config
+
     try:
-        return json.loads((dataset / "split.json").read_text(encoding="utf-8"))["config"]
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+        return read_split_config(dataset / "split.json")
+    except (OSError, InputError):
         return None
 
 

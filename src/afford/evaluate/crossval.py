@@ -16,7 +16,6 @@ Nothing is re-predicted: the inputs are the reports' ``predictions.parquet`` and
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,6 +32,7 @@ from afford.evaluate.metrics import (
     BootstrapConfig,
     evaluate_task,
 )
+from afford.evaluate.report import _load_metrics, _task_section, fmt_ci, fmt_value, summary_table
 from afford.label.affordances import BY_NAME, TASK_NAMES
 
 __all__ = ["PoolConfig", "PooledBaseline", "pool_folds"]
@@ -72,17 +72,16 @@ class PooledBaseline:
     folds: tuple[Baseline, ...]
     fold_of_row: np.ndarray
 
-    def _per_row(self, values: list[float]) -> np.ndarray:
+    def _per_row(self, values: list[float], n: int) -> np.ndarray:
+        if n != len(self.fold_of_row):
+            raise ValueError(f"pooled baseline has {len(self.fold_of_row)} rows, asked for {n}")
         return np.asarray(values, np.float64)[self.fold_of_row]
 
     def predict(self, n: int) -> np.ndarray:
-        if n != len(self.fold_of_row):
-            raise ValueError(f"pooled baseline has {len(self.fold_of_row)} rows, asked for {n}")
-        return self._per_row([b.value for b in self.folds])
+        return self._per_row([b.value for b in self.folds], n)
 
     def predict_class(self, n: int) -> np.ndarray:
-        values = [b.value if b.class_value is None else b.class_value for b in self.folds]
-        return self._per_row(values) if n == len(self.fold_of_row) else self.predict(n)
+        return self._per_row([b.value if b.class_value is None else b.class_value for b in self.folds], n)
 
     @property
     def class_counts(self) -> dict[str, int] | None:
@@ -103,15 +102,7 @@ class PooledBaseline:
 
 def _read_report(path: Path) -> tuple[dict[str, Any], pd.DataFrame]:
     path = Path(path)
-    file = path / "metrics.json"
-    if not file.is_file():
-        raise DataNotFoundError("no metrics.json here (run `afford evaluate` on the fold first)", path=path)
-    try:
-        metrics = json.loads(file.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"not a readable metrics.json ({type(exc).__name__})", path=file) from None
-    if not (isinstance(metrics, dict) and isinstance(metrics.get("tasks"), dict) and isinstance(metrics.get("run"), dict)):
-        raise InputError("not a metrics.json written by `afford evaluate` (keys missing)", path=file)
+    metrics = _load_metrics(path)
     if "folds" in metrics:
         raise InputError("this is a pooled report already; pool the per-fold reports", path=path)
     pred_file = path / "predictions.parquet"
@@ -133,14 +124,14 @@ def _fold_of_report(metrics: dict[str, Any]) -> dict[str, Any] | None:
     if "split_config" in ds:
         return ds["split_config"]
     from afford.dataset.reader import views_hash
+    from afford.evaluate import _split_config
 
     path = Path(str(ds.get("path", "")))
     try:
-        if views_hash(path) != ds.get("views_sha256"):
-            return None  # re-split since: its split.json describes another split
-        return json.loads((path / "split.json").read_text(encoding="utf-8"))["config"]
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError):
+        same = views_hash(path) == ds.get("views_sha256")
+    except OSError:
         return None
+    return _split_config(path) if same else None  # re-split since: its split.json describes another split
 
 
 def _fold_check(metrics: list[dict[str, Any]], names: list[str]) -> dict[str, Any]:
@@ -289,7 +280,6 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     figures = {"overview": _overview_figure(results, fig_dir, human=False),
                "folds": _folds_figure(results, fig_dir, fold_no)}
     digest = hashlib.sha256("".join(sorted(str(m["dataset"].get("views_sha256", "")) for m in metrics)).encode()).hexdigest()
-    level = config.confidence
     pooled = {
         "afford_version": __version__,
         "command": command or "afford pool-folds " + " ".join(str(p) for p in paths) + f" --out {out}",
@@ -311,7 +301,6 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
         "fold_check": folds_info,
         "tasks": results,
         "figures": figures,
-        "confidence_level": level,
     }
     written = {out / f for group in figures.values() for f in group}
     for stale in fig_dir.glob("*.png"):
@@ -372,8 +361,6 @@ def _per_fold(task: str, metrics: list[dict[str, Any]], names: list[str]) -> lis
 
 def render_pooled(pooled: dict[str, Any]) -> str:
     """``report.md`` of a pooled cross-validation (``pooled`` as written to ``metrics.json``)."""
-    from afford.evaluate.report import _task_section, fmt_ci, fmt_value, summary_table
-
     level = f"{100 * float(pooled['config']['confidence']):g}%"
     fc = pooled["fold_check"]
     lines = [f"# Cross-validation of `{pooled['run']['config']['model']}` over {len(pooled['folds'])} geographic "
@@ -396,8 +383,8 @@ def render_pooled(pooled: dict[str, Any]) -> str:
         + "; *beats baseline*: the paired interval of model - baseline excludes 0 on the model's side",
         f"- afford {pooled['afford_version']}", "",
         "| fold | report | run | views | panoramas | checkpoint epoch |", "|---|---|---|---|---|---|"]
-    for i, f in enumerate(pooled["folds"]):
-        lines.append(f"| {f.get('fold', i)} | `{f['report']}` | `{f['run']}` | {f['n_views']} | {f['n_panoramas'] or '-'} | {f['epoch']} |")
+    for f in pooled["folds"]:
+        lines.append(f"| {f['fold']} | `{f['report']}` | `{f['run']}` | {f['n_views']} | {f['n_panoramas'] or '-'} | {f['epoch']} |")
     from afford.evaluate.overlap import overlap_warnings
 
     for f in pooled["folds"]:
@@ -406,9 +393,9 @@ def render_pooled(pooled: dict[str, Any]) -> str:
     lines += ["", "## Summary", "", *summary_table(pooled["tasks"], level, per_fold=True)]
     own = [f.get("confidence") for f in pooled["folds"]]
     other_level = any(c is None or not math.isclose(float(c), float(pooled["config"]["confidence"])) for c in own)
-    heads = [f"fold {f.get('fold', i)}" + ((f" ({100 * float(c):g}% CI)" if c is not None else " (CI level unknown)")
-                                           if other_level else "")
-             for i, (f, c) in enumerate(zip(pooled["folds"], own, strict=True))]
+    heads = [f"fold {f['fold']}" + ((f" ({100 * float(c):g}% CI)" if c is not None else " (CI level unknown)")
+                                    if other_level else "")
+             for f, c in zip(pooled["folds"], own, strict=True)]
     lines += ["", "Per fold (each report's own primary metric and interval):", "",
               "| affordance | " + " | ".join(heads) + " | mean ± sd over folds |",
               "|---" * (len(pooled["folds"]) + 2) + "|"]
