@@ -838,3 +838,38 @@ def test_ddp_resume_mid_epoch_keeps_every_process_train_loss(tmp_path):
     ddp(tmp_path / "cut", 0)
     full, cut = (pd.read_csv(tmp_path / r / "metrics.csv") for r in ("full", "cut"))
     pd.testing.assert_frame_equal(cut, full, rtol=1e-5)
+
+
+def _collective_worker(rank, world, port, result_dir):
+    """Collectives through the training loop's _Distributed, with DDP alive (it keeps the group's threads)."""
+    from afford.train.loop import _Distributed
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))  # fmt: skip
+    torch.set_num_threads(1)
+    dist = _Distributed.start("cpu")
+    ddp = nn.parallel.DistributedDataParallel(nn.Linear(3, 1))
+    still_held, sums = 0, []
+    for i in range(60):
+        t = torch.full((3,), float(rank + i), dtype=torch.float64)
+        dist.all_reduce(t) if i % 2 else dist.broadcast(t, 0)
+        still_held += t._use_count() > 1  # the gloo thread still owns it: our reference is not the last
+        sums.append(float(t[0]))
+    flags = [dist.any(rank == 1 and i == 3) for i in range(5)]
+    (result_dir / f"rank{rank}.json").write_text(json.dumps({"held": still_held, "sums": sums, "flags": flags}))
+    del ddp
+    dist.stop()
+
+
+def test_collectives_return_only_once_gloo_has_released_the_tensor(tmp_path):
+    """gloo's worker thread keeps a collective's tensor for a moment after the call returns (measured:
+    ~30 % of all-reduces), and DDP keeps the group's threads alive until exit: a collective just before
+    a process ends then left that thread the tensor's last owner during interpreter shutdown, which
+    aborts the process (SIGABRT, 'terminate called without an active exception'; seen in this suite).
+    The loop's collectives return only once the caller's reference is the last."""
+    torch.multiprocessing.spawn(_collective_worker, args=(2, _free_port(), tmp_path), nprocs=2, join=True)
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert r0["held"] == 0 and r1["held"] == 0
+    expected = [float(2 * i + 1) if i % 2 else float(i) for i in range(60)]  # sums of rank+i; rank 0's value
+    assert r0["sums"] == expected and r1["sums"] == expected
+    assert r0["flags"] == r1["flags"] == [False, False, False, True, False]

@@ -603,7 +603,7 @@ def _share_rank0_bn_stats(model: nn.Module, dist) -> None:
     share of the batches; give every process rank 0's, so validation scores the model rank 0 saves."""
     for bn in batchnorm_layers(model):
         for buf in (bn.running_mean, bn.running_var):
-            torch.distributed.broadcast(buf, 0)
+            dist.broadcast(buf, 0)
 
 
 def _accumulate(sums: dict, losses: dict[str, torch.Tensor], known: dict[str, torch.Tensor]) -> None:
@@ -623,8 +623,7 @@ def _all_reduced(sums: dict, tasks, dist) -> dict[str, float]:
     """The epoch's sums over every process (one collective per validation, on every process)."""
     keys = [k for t in tasks for k in (t, f"n_{t}")]
     values = torch.tensor([float(sums.get(k, 0.0)) for k in keys], dtype=torch.float64, device=dist.device)
-    if dist.world > 1:
-        torch.distributed.all_reduce(values)
+    dist.all_reduce(values)
     return dict(zip(keys, values.tolist(), strict=True))
 
 
@@ -747,6 +746,28 @@ class _StopFlag:
                 signal.signal(s, h)
 
 
+def _use_count(t: torch.Tensor) -> int:
+    return t._use_count() if hasattr(t, "_use_count") else 0
+
+
+def _wait_released(t: torch.Tensor, held: int, timeout_s: float = 10.0) -> None:
+    """Wait until the gloo worker thread has dropped its reference to ``t`` after a collective.
+
+    A collective returns once its result is in ``t``, but gloo's worker thread still holds ``t`` for a
+    moment (measured: after 30 % of all-reduces). DDP keeps the process group, hence those threads,
+    alive until the interpreter exits (PyTorch 2.13: constructing DDP alone does), so a collective
+    right before a process ends could leave that thread the tensor's last owner during interpreter
+    finalization, where releasing a Python tensor aborts the process ("terminate called without an
+    active exception", SIGABRT: a finished torchrun process reported as failed). Waiting here makes
+    the caller's thread, which holds the GIL, the last owner. CUDA (NCCL) is not affected.
+    """
+    if t.device.type != "cpu" or held == 0:
+        return
+    deadline = time.monotonic() + timeout_s
+    while _use_count(t) > held and time.monotonic() < deadline:
+        time.sleep(1e-5)
+
+
 @dataclass
 class _Distributed:
     """This process's place in a ``torchrun`` job (world 1 when run alone) and its device."""
@@ -780,16 +801,24 @@ class _Distributed:
         if self.world > 1:
             torch.distributed.barrier()
 
-    def all_reduce(self, t: torch.Tensor) -> None:
+    def all_reduce(self, t: torch.Tensor, op=None) -> None:
         if self.world > 1:
-            torch.distributed.all_reduce(t)
+            held = _use_count(t)
+            torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.SUM if op is None else op)
+            _wait_released(t, held)
+
+    def broadcast(self, t: torch.Tensor, src: int = 0) -> None:
+        if self.world > 1:
+            held = _use_count(t)
+            torch.distributed.broadcast(t, src)
+            _wait_released(t, held)
 
     def any(self, flag: bool) -> bool:
         """True on every process when ``flag`` is True on any (so all stop at the same step)."""
         if self.world == 1:
             return flag
         t = torch.tensor([1.0 if flag else 0.0], device=self.device)
-        torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
+        self.all_reduce(t, op=torch.distributed.ReduceOp.MAX)
         return bool(t.item())
 
     @contextmanager
