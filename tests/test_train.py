@@ -256,17 +256,16 @@ def test_a_diverging_run_stops_with_one_clear_error_and_a_finite_last_pt(small, 
 def test_train_rows_weigh_each_batch_by_its_known_labels():
     # metrics.csv's train loss is the mean over the epoch's known labels, as validation's is: a batch with
     # 1 known distance (loss 1) and one with 3 (loss 3) average 2.5, not 2.0; a batch with none adds nothing.
-    from afford.train.loop import _accumulate, _all_reduced, _metric_rows
+    from afford.train.loop import _accumulate, _all_reduced, _Distributed, _metric_rows
 
-    class One:
-        world, device = 1, torch.device("cpu")
+    one = _Distributed(rank=0, world=1, device=torch.device("cpu"))
 
     sums: dict = {}
     for loss, n_known in ((1.0, 1), (3.0, 3), (0.0, 0)):
         known = torch.zeros(8, dtype=torch.bool)
         known[:n_known] = True
         _accumulate(sums, {"distance_to_intersection": torch.tensor(loss)}, {"distance_to_intersection": known})
-    train, _ = _metric_rows(1, 3, _all_reduced(sums, ("distance_to_intersection",), One()),
+    train, _ = _metric_rows(1, 3, _all_reduced(sums, ("distance_to_intersection",), one),
                             {"distance_to_intersection": 0.0, "total": 0.0}, ("distance_to_intersection",))
     assert train["distance_to_intersection"] == pytest.approx(2.5)
 
