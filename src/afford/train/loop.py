@@ -802,15 +802,16 @@ class _Distributed:
             torch.distributed.barrier()
 
     def all_reduce(self, t: torch.Tensor, op=None) -> None:
-        if self.world > 1:
-            held = _use_count(t)
-            torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.SUM if op is None else op)
-            _wait_released(t, held)
+        self._collective(torch.distributed.all_reduce, t, **({} if op is None else {"op": op}))  # default: sum
 
     def broadcast(self, t: torch.Tensor, src: int = 0) -> None:
+        self._collective(torch.distributed.broadcast, t, src)
+
+    def _collective(self, call, t: torch.Tensor, *args, **kwargs) -> None:
+        """``call(t, ...)`` in place on every process, returning once gloo has let go of ``t``."""
         if self.world > 1:
             held = _use_count(t)
-            torch.distributed.broadcast(t, src)
+            call(t, *args, **kwargs)
             _wait_released(t, held)
 
     def any(self, flag: bool) -> bool:
