@@ -265,12 +265,12 @@ def test_failed_items_are_retried_only_when_asked(tmp_path: Path):
 
 
 def test_a_network_failure_is_retried_by_a_plain_rerun_and_the_graph_behind_it_is_reached(tmp_path: Path):
-    class Blip(GraphSource):  # one lookup fails after all its retries, then the service is fine
-        blips = {"g_0_1"}
+    class Blip(GraphSource):  # a lookup fails after all its retries, twice (its retry in the run too), then works
+        blips = {"g_0_1": 2}
 
         def resolve(self, item_id, record=None):
-            if item_id in self.blips:
-                self.blips.discard(item_id)
+            if self.blips.get(item_id, 0) > 0:
+                self.blips[item_id] -= 1
                 raise NetworkError("Street View failed for x after 5 attempts: timed out after 30 s")
             return super().resolve(item_id, record)
 
@@ -280,6 +280,28 @@ def test_a_network_failure_is_retried_by_a_plain_rerun_and_the_graph_behind_it_i
     report = crawl(GraphSource(chain.panoramas), tmp_path, seeds=["g_0_0"])  # the same command, no --retry-failed
     assert (report.done, report.failed, report.pending) == (6, 0, 0)
     assert [i for i, _ in _state(tmp_path)[1]] == [f"g_0_{c}" for c in range(6)]
+
+
+@pytest.mark.parametrize("max_panos", [None, 12])
+def test_a_network_blip_is_retried_before_the_crawl_goes_deeper(tmp_path: Path, max_panos: int | None):
+    class Blip(GraphSource):  # one lookup fails after all its retries; the service is fine again at once
+        blips = {"g_1_1"}  # level 2 of the grid from g_0_0
+
+        def resolve(self, item_id, record=None):
+            if item_id in self.blips:
+                self.blips.discard(item_id)
+                raise NetworkError("Street View failed for x after 5 attempts: timed out after 30 s")
+            return super().resolve(item_id, record)
+
+    grid = build_grid_source()
+    config = CrawlConfig(max_panos=max_panos)
+    crawl(GraphSource(grid.panoramas), tmp_path / "plain", seeds=["g_0_0"], config=config)
+    report = crawl(Blip(grid.panoramas), tmp_path / "blip", seeds=["g_0_0"], config=config)
+    assert report.failed_by_reason == ({"not_found": 1} if max_panos is None else {})
+    done = _state(tmp_path / "blip")[1]
+    assert [lvl for _, lvl in done] == sorted(lvl for _, lvl in done)  # saved level by level, the blip in its own
+    assert {i for i, _ in done} == {i for i, _ in _state(tmp_path / "plain")[1]}  # the same set, also under --max
+    assert ("g_1_1", 2) in done
 
 
 def test_an_http_status_error_fails_only_its_item_and_the_crawl_goes_on(tmp_path: Path):

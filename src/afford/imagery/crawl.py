@@ -18,9 +18,11 @@ local GSV folder keeps what levels its crops.
 State lives in ``DIR/crawl_state.sqlite``: one row per known id with its BFS
 level, discovery order, status (``pending``/``done``/``failed`` with a reason)
 and sidecar record. A failure for network reasons (``network: ...``, the
-service kept failing after every retry) is not the item's fault: every run
-starts by putting such items back in the frontier, so a plain rerun retries
-them and reaches the panoramas behind them. Failures that are the item's own
+service kept failing after every retry) is not the item's fault: the run tries
+such an item once more before it goes a level deeper (so a blip keeps the
+breadth-first order and does not cut off the graph behind the item), and every
+run starts by putting such items back in the frontier, so a plain rerun retries
+them again and reaches the panoramas behind them. Failures that are the item's own
 (``not_found``, ``http_404``, ``blank_or_partial``...) stay failed unless
 ``retry_failed`` is set. ``DIR/crawl.json`` says how the last run ended
 (``status``: ``running``, ``frontier_empty``, ``max_panos``, ``interrupted``,
@@ -133,8 +135,8 @@ class CrawlConfig:
     max_network_streak
         After this many items in a row fail for network reasons, stop (they are
         put back as pending, so a rerun retries them): the service is down.
-        Fewer are recorded as failed with reason ``network`` and retried by the
-        next run.
+        Fewer are recorded as failed with reason ``network``, tried once more
+        before the crawl goes a level deeper, and retried by the next run.
     sidecar_every_s
         Rewrite the sidecar CSVs at least this often (seconds) while crawling,
         and always at the end; the state file is the truth in between.
@@ -625,6 +627,8 @@ def crawl(
         counts = state.counts()
         n_done = counts["done"]
         streak: list[str] = []
+        blipped: dict[str, int] = {}  # failed for network reasons in this run, not yet retried: id -> level
+        retried: set[str] = set()
         last_sidecar = time.monotonic()
         sidecar_cost = 0.0
         stopped = "frontier_empty"
@@ -636,6 +640,16 @@ def crawl(
                     stopped = "max_panos"
                     break
                 item = state.next_pending()
+                # A network failure gets one more try in this run before the crawl goes a level
+                # deeper (or runs dry), so a blip neither cuts off the graph behind the item until
+                # the next run nor lets deeper items be saved before it (breadth-first order).
+                due = [i for i, lvl in blipped.items() if item is None or lvl < item[1]]
+                if due:
+                    with state.transaction():
+                        state.requeue(due)
+                    for i in due:
+                        del blipped[i]
+                    continue
                 if item is None:
                     if not refill(state):
                         break
@@ -643,7 +657,11 @@ def crawl(
                 item_id, level, seed_record = item
                 status, fetched = _process(source, state, out_dir, item_id, level, seed_record, config, hooks)
                 if status == "network":
-                    streak.append(item_id)
+                    if item_id not in retried:
+                        retried.add(item_id)
+                        blipped[item_id] = level
+                    if item_id not in streak:
+                        streak.append(item_id)
                     if len(streak) >= config.max_network_streak:
                         with state.transaction():
                             state.requeue(streak)
