@@ -264,3 +264,14 @@ def test_malformed_overpass_node_is_a_clear_error(tmp_path):
     path.write_text('{"elements": [{"type": "node", "id": 1, "lat": null, "lon": 5.0}]}', encoding="utf-8")
     with pytest.raises(InputError, match=r"malformed node element #0"):
         read_osm(path)
+
+
+@pytest.mark.parametrize("tags", [["highway", "residential"], "highway=residential"])
+def test_overpass_way_tags_of_the_wrong_shape_are_a_clear_error(tmp_path, tags):
+    doc = tee_map().overpass_json()
+    next(el for el in doc["elements"] if el["type"] == "way")["tags"] = tags
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    expected = r"bad\.json: malformed way element #\d+ .*'tags' is a (list|str)"
+    with pytest.raises(InputError, match=expected):
+        read_osm(path)

@@ -231,7 +231,10 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
         if not isinstance(el, dict) or el.get("type") != "way":
             continue
         try:
-            tags = {str(k): str(v) for k, v in (el.get("tags") or {}).items()}
+            raw_tags = el.get("tags") or {}
+            if not isinstance(raw_tags, dict):
+                raise TypeError(f"'tags' is a {type(raw_tags).__name__}, not an object")
+            tags = {str(k): str(v) for k, v in raw_tags.items()}
             refs = [int(r) for r in el.get("nodes", [])]
             geometry = el.get("geometry")
             if geometry and len(geometry) == len(refs):
