@@ -15,6 +15,7 @@ from afford.models import (
     forward_gflops,
     head_dims,
     list_models,
+    model_entry,
     model_stats,
 )
 from afford.models.heads import Heads
@@ -73,6 +74,26 @@ def test_flop_count_matches_the_layer_arithmetic():
     assert stats.gflops == pytest.approx(2 * macs / 1e9, rel=1e-3)
     small = create_model("afford-net", input_size=64)
     assert 0 < forward_gflops(small) < stats.gflops / 100
+
+
+@pytest.mark.parametrize("name", list_models())
+def test_flops_at_another_input_size_are_those_of_the_model_built_at_that_size(name):
+    """The dense layer after the flatten fits one input size; asking for another must not run the model at it."""
+    with torch.device("meta"):
+        model = create_model(name, tasks=("wrong_way",), input_size=96)
+    for size in (model_entry(name).min_input_size, 64, 160):
+        assert forward_gflops(model, size) == model_stats(name, tasks=("wrong_way",), input_size=size).gflops, size
+    assert model.input_size == 96 and model.training
+    with pytest.raises(InputError, match=r"input size 20 is too small for model"):
+        forward_gflops(model, 20)
+
+
+def test_flops_at_another_input_size_keep_the_factory_arguments():
+    narrow = {"widths": (16, 32, 64, 96), "stem": 12}
+    small = create_model("afford-net", input_size=64, **narrow)
+    with torch.device("meta"):
+        at_128 = create_model("afford-net", input_size=128, **narrow)
+    assert forward_gflops(small, 128) == forward_gflops(at_128) < forward_gflops(create_model("afford-net"))
 
 
 def test_unknown_model_lists_the_available_ones():

@@ -53,11 +53,18 @@ def forward_gflops(model: AffordanceModel, input_size: int | None = None) -> flo
     """Forward GFLOPs of ONE image (multiply and add counted separately: 2 per MAC).
 
     Counted by ``torch.utils.flop_counter`` (convolutions and matrix products, the bulk of the work)
-    on a batch of 2 in eval mode, divided by 2.
+    on a batch of 2 in eval mode, divided by 2. ``input_size`` (square side in pixels, at least the
+    model's ``min_input_size``; default the model's own) other than the model's is counted on a copy
+    of the same architecture built at that size on the meta device, since the dense layers after a
+    flatten fit one input size only.
     """
     from torch.utils.flop_counter import FlopCounterMode
 
-    size = input_size or model.input_size
+    size = model.input_size if input_size is None else int(input_size)
+    if size != model.input_size:
+        with torch.device("meta"):
+            model = create_model(model.registry_name, tasks=model.tasks, input_size=size, loss=model.loss_mode,
+                                 **model.factory_kwargs)  # fmt: skip
     device = next(model.parameters()).device  # a model built on the meta device is counted without computing
     was_training = model.training
     model.eval()

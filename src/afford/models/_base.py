@@ -23,6 +23,10 @@ class AffordanceModel(nn.Module):
         What the model was built for; checkpoints are checked against them on reload.
     l2_heads
         Whether :meth:`kernel_parameters` includes the heads' weights.
+    registry_name, factory_kwargs
+        The name and extra factory arguments :func:`~afford.models.create_model` built it with (a
+        variant registered under its own name keeps ``name``), so the same architecture can be
+        rebuilt at another input size.
     """
 
     def __init__(
@@ -42,6 +46,8 @@ class AffordanceModel(nn.Module):
         self.loss_mode = heads.loss_mode
         self.input_size = int(input_size)
         self.l2_heads = l2_heads
+        self.registry_name: str = name
+        self.factory_kwargs: dict = {}
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """``(N, 3, H, W)`` float in [0, 1] -> ``{task: (N, head_dim)}`` raw outputs.

@@ -83,4 +83,6 @@ def create_model(
     size = entry.input_size if input_size is None else int(input_size)
     if size < entry.min_input_size:
         raise InputError(f"input size {size} is too small for model {name!r} (at least {entry.min_input_size} pixels)")
-    return entry.factory(tasks=parse_tasks(tasks), input_size=size, loss=check_loss_mode(loss), **kwargs)
+    model = entry.factory(tasks=parse_tasks(tasks), input_size=size, loss=check_loss_mode(loss), **kwargs)
+    model.registry_name, model.factory_kwargs = name, dict(kwargs)  # to rebuild it at another size (forward_gflops)
+    return model
