@@ -275,3 +275,19 @@ def test_overpass_way_tags_of_the_wrong_shape_are_a_clear_error(tmp_path, tags):
     expected = r"bad\.json: malformed way element #\d+ .*'tags' is a (list|str)"
     with pytest.raises(InputError, match=expected):
         read_osm(path)
+
+
+@pytest.mark.parametrize("lat", [float("nan"), float("inf"), 95.0])
+@pytest.mark.parametrize("form", ["out", "out geom"])
+def test_overpass_position_outside_wgs84_is_a_clear_error(tmp_path, lat, form):
+    way = {"type": "way", "id": 5, "nodes": [1, 2], "tags": {"highway": "residential"}}
+    points = [{"lat": lat, "lon": 5.0}, {"lat": 60.001, "lon": 5.0}]
+    if form == "out":
+        elements = [{"type": "node", "id": i, **pt} for i, pt in enumerate(points, 1)] + [way]
+        what = "node element #0"
+    else:
+        elements, what = [{**way, "geometry": points}], "way element #0"
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"elements": elements}), encoding="utf-8")  # NaN, Infinity as Python writes them
+    with pytest.raises(InputError, match=rf"bad\.json: malformed {what} .*not a WGS84 position"):
+        read_osm(path)

@@ -211,6 +211,17 @@ def _read_overpass_json(path: Path) -> OsmData:
     return overpass_to_osmdata(doc, path=path)
 
 
+def _latlon(lat: float, lon: float) -> tuple[float, float]:
+    """``(lat, lon)`` of a JSON element as floats; ``ValueError`` unless within [-90, 90] x [-180, 180].
+
+    NaN and Infinity (which Python's ``json`` reads) fail too: they would reach the frame as a position.
+    """
+    lat_f, lon_f = float(lat), float(lon)
+    if not (-90.0 <= lat_f <= 90.0 and -180.0 <= lon_f <= 180.0):  # also false for NaN
+        raise ValueError(f"lat {lat!r}, lon {lon!r} is not a WGS84 position")
+    return lat_f, lon_f
+
+
 def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
     """Convert a parsed Overpass JSON answer (``out;`` or ``out geom;``) to :class:`OsmData`."""
     if not isinstance(doc, dict) or not isinstance(doc.get("elements"), list):
@@ -223,7 +234,7 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
     for index, el in enumerate(elements):
         if isinstance(el, dict) and el.get("type") == "node" and "lat" in el and "lon" in el:
             try:
-                coords[int(el["id"])] = (float(el["lat"]), float(el["lon"]))
+                coords[int(el["id"])] = _latlon(el["lat"], el["lon"])
             except (KeyError, TypeError, ValueError) as exc:
                 raise InputError(f"malformed node element #{index} ({exc!r})", path=path) from None
     roads, buildings = _WayCollector(), _WayCollector()
@@ -238,7 +249,7 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
             refs = [int(r) for r in el.get("nodes", [])]
             geometry = el.get("geometry")
             if geometry and len(geometry) == len(refs):
-                nodes = [(r, float(g["lat"]), float(g["lon"])) for r, g in zip(refs, geometry, strict=True)
+                nodes = [(r, *_latlon(g["lat"], g["lon"])) for r, g in zip(refs, geometry, strict=True)
                          if g is not None]
             else:
                 nodes = [(r, *coords[r]) for r in refs if r in coords]
