@@ -291,3 +291,23 @@ def test_overpass_position_outside_wgs84_is_a_clear_error(tmp_path, lat, form):
     path.write_text(json.dumps({"elements": elements}), encoding="utf-8")  # NaN, Infinity as Python writes them
     with pytest.raises(InputError, match=rf"bad\.json: malformed {what} .*not a WGS84 position"):
         read_osm(path)
+
+
+@pytest.mark.parametrize("fmt", ["json", "osm"])
+def test_a_way_given_twice_is_read_once(tmp_path, fmt):
+    b = OsmBuilder()
+    b.node("a", 0, 0), b.node("m", 50, 0), b.node("c", 100, 0)
+    b.way(1, ["a", "m", "c"], highway="residential")
+    if fmt == "json":
+        doc = b.overpass_json()
+        doc["elements"].append(dict(doc["elements"][-1]))  # two answers concatenated
+        path = tmp_path / "twice.json"
+        path.write_text(json.dumps(doc), encoding="utf-8")
+    else:
+        way = b.xml().split("  <way", 1)[1].split("</way>", 1)[0]
+        path = tmp_path / "twice.osm"
+        path.write_text(b.xml().replace("</osm>", f"  <way{way}</way>\n</osm>"), encoding="utf-8")
+    assert read_osm(path).roads.ids.tolist() == [1]
+    summary = RoadNetwork.from_file(path).summary()
+    assert (summary["junctions"], summary["dead_ends"]) == (0, 2)
+    assert summary["road_km"] == pytest.approx(0.1, abs=1e-4)

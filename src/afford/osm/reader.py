@@ -5,7 +5,7 @@ Overpass JSON (``.json``, ``.json.gz``). Only ways are kept, with the node
 positions they reference: ways with a ``highway`` tag (roads, paths) and closed
 ways with a ``building`` tag (footprints, for the renderer). A way's nodes that
 lie outside a clipped extract are dropped; a way left with fewer than two nodes
-is dropped too.
+is dropped too. A way id given twice is read once (the first).
 """
 
 from __future__ import annotations
@@ -82,8 +82,14 @@ class _WayCollector:
         self.node_ids: list[int] = []
         self.lat: list[float] = []
         self.lon: list[float] = []
+        self._seen: set[int] = set()
 
     def add(self, way_id: int, tags: dict[str, str], nodes: list[tuple[int, float, float]]) -> None:
+        # A way given twice (merged or overlapping extracts, concatenated answers) is kept once: twice,
+        # every node would be shared and each road would turn into a chain of junctions.
+        if way_id in self._seen:
+            return
+        self._seen.add(way_id)
         kept: list[tuple[int, float, float]] = []
         for node in nodes:
             if not kept or kept[-1][0] != node[0]:
