@@ -92,6 +92,24 @@ def test_config_round_trip_and_errors():
         SynthConfig(gps_sigma_m=-1)
 
 
+def test_config_refuses_bad_seeds_sizes_and_weathers_in_one_error(tmp_path):
+    # These raised bare ValueError/TypeError (a negative seed only once numpy drew the poses).
+    with pytest.raises(InputError, match=r"seed must be a non-negative integer, got -1; .*pano_size must be .* got \(1024,\)"):
+        SynthConfig.from_dict({"seed": -1, "pano_size": [1024]})
+    for bad, match in ((dict(seed=1.5), "seed must be a non-negative integer"), (dict(n_panos=True), "n_panos must be"),
+                       (dict(pano_size=(1024, 512, 3)), "pano_size must be"), (dict(pano_size="1024x512"), "pano_size must be"),
+                       (dict(weather=3), "weather must be a non-empty subset")):  # fmt: skip
+        with pytest.raises(InputError, match=match):
+            SynthConfig(**bad)
+    cfg = SynthConfig(n_panos=np.int64(5), seed=np.int64(2), pano_size=[64, 32], weather=["fog"])
+    assert (cfg.n_panos, cfg.seed, cfg.pano_size, cfg.weather) == (5, 2, (64, 32), ("fog",))
+    assert type(cfg.seed) is int and SynthConfig.from_dict(cfg.to_dict()) == cfg
+    osm = tmp_path / "x.osm"
+    osm.write_text("<osm/>")
+    with pytest.raises(InputError, match=r"synth spec 'synth:.*x.osm\?seed=-1': bad synth config: seed must be"):
+        parse_spec(f"synth:{osm}?seed=-1")
+
+
 def test_parse_spec(tmp_path, maps):
     osm = tmp_path / "m.osm"
     b = OsmBuilder()

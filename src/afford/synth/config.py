@@ -11,6 +11,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+import numpy as np
+
 from afford._errors import InputError
 
 WEATHERS: tuple[str, ...] = ("clear", "overcast", "fog", "dusk")
@@ -96,17 +98,25 @@ class SynthConfig:
         problems: list[str] = []
         if isinstance(self.weather, str):
             object.__setattr__(self, "weather", tuple(w.strip() for w in self.weather.split(",") if w.strip()))
-        object.__setattr__(self, "weather", tuple(self.weather))
-        object.__setattr__(self, "pano_size", tuple(int(v) for v in self.pano_size))
-        if not isinstance(self.n_panos, int) or self.n_panos < 0:
-            problems.append(f"n_panos must be a non-negative integer, got {self.n_panos!r}")
+        if isinstance(self.weather, list | tuple):
+            object.__setattr__(self, "weather", tuple(self.weather))
+        if isinstance(self.pano_size, list | tuple) and all(_is_int(v) for v in self.pano_size):
+            object.__setattr__(self, "pano_size", tuple(int(v) for v in self.pano_size))
+        for name in ("n_panos", "seed"):  # numpy seeds must be non-negative integers
+            value = getattr(self, name)
+            if not _is_int(value) or value < 0:
+                problems.append(f"{name} must be a non-negative integer, got {value!r}")
+            else:
+                object.__setattr__(self, name, int(value))  # plain int: to_dict goes to JSON
         if self.markings not in MARKINGS:
             problems.append(f"markings must be one of {', '.join(MARKINGS)}, got {self.markings!r}")
-        if not self.weather or any(w not in WEATHERS for w in self.weather):
-            problems.append(f"weather must be a non-empty subset of {', '.join(WEATHERS)}, got {','.join(self.weather)!r}")
-        w, h = self.pano_size
-        if len(self.pano_size) != 2 or w != 2 * h or not 16 <= h <= 8192:
-            problems.append(f"pano_size must be (2 h, h) with 16 <= h <= 8192, got {self.pano_size!r}")
+        if not isinstance(self.weather, tuple) or not self.weather or any(w not in WEATHERS for w in self.weather):
+            shown = ",".join(map(str, self.weather)) if isinstance(self.weather, tuple) else self.weather
+            problems.append(f"weather must be a non-empty subset of {', '.join(WEATHERS)}, got {shown!r}")
+        size = self.pano_size
+        if not (isinstance(size, tuple) and len(size) == 2 and all(_is_int(v) for v in size)
+                and size[0] == 2 * size[1] and 16 <= size[1] <= 8192):  # fmt: skip
+            problems.append(f"pano_size must be (2 h, h) with 16 <= h <= 8192, got {size!r}")
         for name in ("gps_sigma_m", "gps_sigma_deg", "heading_jitter_deg", "lateral_jitter_m"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
@@ -147,3 +157,8 @@ class SynthConfig:
         if "pano_size" in d:
             d["pano_size"] = tuple(d["pano_size"])
         return cls(**d)
+
+
+def _is_int(value: Any) -> bool:
+    """An integer (numpy's too), not a bool."""
+    return isinstance(value, int | np.integer) and not isinstance(value, bool)

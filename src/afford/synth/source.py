@@ -292,7 +292,10 @@ def parse_spec(spec: str) -> tuple[Path, SynthConfig]:
             valid = sorted(set(_SPEC_KEYS) | fields - set(_SPEC_KEYS.values()))
             raise InputError(f"unknown synth spec key {key!r} in {spec!r}; valid keys: {', '.join(valid)}")
         kwargs[name] = _coerce(name, value, spec)
-    return path, SynthConfig(**kwargs)
+    try:
+        return path, SynthConfig(**kwargs)
+    except InputError as exc:
+        raise InputError(f"synth spec {spec!r}: {exc}") from None
 
 
 def _coerce(name: str, value: str, spec: str) -> Any:
