@@ -311,3 +311,33 @@ def test_a_way_given_twice_is_read_once(tmp_path, fmt):
     summary = RoadNetwork.from_file(path).summary()
     assert (summary["junctions"], summary["dead_ends"]) == (0, 2)
     assert summary["road_km"] == pytest.approx(0.1, abs=1e-4)
+
+
+@pytest.mark.parametrize("fmt", ["osm", "json", "json geom"])
+def test_a_road_with_missing_nodes_inside_is_split_not_joined_across_the_gap(tmp_path, fmt):
+    # the road bends 100 m east through c; an extract that lacks c must not invent the straight b-d
+    b = OsmBuilder()
+    for name, east, north in [("a", 0, 0), ("b", 0, 100), ("c", 100, 150), ("d", 0, 200), ("e", 0, 300)]:
+        b.node(name, east, north)
+    b.way(1, ["a", "b", "c", "d", "e"], highway="residential")
+    if fmt == "osm":
+        path = tmp_path / "gap.osm"
+        path.write_text(b.xml().replace('<node id="3"', '<node id="99"'), encoding="utf-8")
+    else:
+        doc = b.overpass_json()
+        if fmt == "json":
+            doc["elements"] = [el for el in doc["elements"] if el.get("id") != 3 or el["type"] != "node"]
+        else:  # out geom(bbox): a node outside the box is null in the way's geometry
+            nodes = {el["id"]: el for el in doc["elements"] if el["type"] == "node"}
+            way = doc["elements"][-1]
+            way["geometry"] = [None if r == 3 else {"lat": nodes[r]["lat"], "lon": nodes[r]["lon"]}
+                               for r in way["nodes"]]
+            doc["elements"] = [way]
+        path = tmp_path / "gap.json"
+        path.write_text(json.dumps(doc), encoding="utf-8")
+    roads = read_osm(path).roads
+    assert roads.ids.tolist() == [1, 1]
+    assert [roads.node_ids[roads.nodes_of(i)].tolist() for i in range(2)] == [[1, 2], [4, 5]]
+    summary = RoadNetwork.from_file(path).summary()
+    assert (summary["edges"], summary["dead_ends"]) == (2, 4)
+    assert summary["road_km"] == pytest.approx(0.2, abs=1e-4)

@@ -4,8 +4,10 @@ Formats: ``.osm``, ``.osm.bz2``, ``.osm.gz``, ``.osm.pbf`` (through pyosmium) an
 Overpass JSON (``.json``, ``.json.gz``). Only ways are kept, with the node
 positions they reference: ways with a ``highway`` tag (roads, paths) and closed
 ways with a ``building`` tag (footprints, for the renderer). A way's nodes that
-lie outside a clipped extract are dropped; a way left with fewer than two nodes
-is dropped too. A way id given twice is read once (the first).
+lie outside a clipped extract are dropped; where that leaves a gap inside a road,
+the road is split there into pieces that keep its id (never joined across the
+gap by a straight line); a way or piece left with fewer than two nodes is
+dropped too. A way id given twice is read once (the first).
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ class OsmWays:
 
     Way ``i`` has id ``ids[i]``, tags ``tags[i]`` and nodes
     ``node_ids[offsets[i]:offsets[i+1]]`` at ``lat``/``lon`` (WGS84 degrees) of
-    the same slice. Consecutive duplicate nodes are removed.
+    the same slice. Consecutive duplicate nodes are removed. Ids repeat only for the
+    pieces of a road split at a gap of missing nodes.
     """
 
     ids: np.ndarray
@@ -73,9 +76,16 @@ class OsmData:
 
 
 class _WayCollector:
-    """Accumulates ways into flat lists, then freezes them into :class:`OsmWays`."""
+    """Accumulates ways into flat lists, then freezes them into :class:`OsmWays`.
 
-    def __init__(self) -> None:
+    ``split_gaps``: a way whose missing nodes leave a gap inside it is split there
+    into pieces (same id and tags) instead of being joined across the gap by a
+    straight line the map does not have (roads); otherwise the nodes it has are
+    joined (building outlines).
+    """
+
+    def __init__(self, *, split_gaps: bool = False) -> None:
+        self.split_gaps = split_gaps
         self.ids: list[int] = []
         self.tags: list[dict[str, str]] = []
         self.lengths: list[int] = []
@@ -84,18 +94,25 @@ class _WayCollector:
         self.lon: list[float] = []
         self._seen: set[int] = set()
 
-    def add(self, way_id: int, tags: dict[str, str], nodes: list[tuple[int, float, float]]) -> None:
+    def add(self, way_id: int, tags: dict[str, str], nodes: list[tuple[int, float, float] | None]) -> None:
+        """Add one way; ``nodes`` are ``(id, lat, lon)`` in way order, ``None`` for one the file lacks."""
         # A way given twice (merged or overlapping extracts, concatenated answers) is kept once: twice,
         # every node would be shared and each road would turn into a chain of junctions.
         if way_id in self._seen:
             return
         self._seen.add(way_id)
-        kept: list[tuple[int, float, float]] = []
+        runs: list[list[tuple[int, float, float]]] = [[]]
         for node in nodes:
-            if not kept or kept[-1][0] != node[0]:
-                kept.append(node)
-        if len(kept) < 2:
-            return
+            if node is None:
+                if self.split_gaps and runs[-1]:
+                    runs.append([])
+            elif not runs[-1] or runs[-1][-1][0] != node[0]:
+                runs[-1].append(node)
+        for run in runs:
+            if len(run) >= 2:
+                self._append(way_id, tags, run)
+
+    def _append(self, way_id: int, tags: dict[str, str], kept: list[tuple[int, float, float]]) -> None:
         self.ids.append(way_id)
         self.tags.append(tags)
         self.lengths.append(len(kept))
@@ -157,7 +174,7 @@ def _read_with_osmium(path: Path) -> OsmData:
 
     if path.stat().st_size == 0:
         raise InputError("file is empty", path=path)
-    roads, buildings = _WayCollector(), _WayCollector()
+    roads, buildings = _WayCollector(split_gaps=True), _WayCollector()
     # libosmium's node location index holds positive ids only; files edited in JOSM (and many
     # hand-made test maps) give unsaved objects negative ids: those ways wait for a second pass.
     waiting: list[tuple[str, int, dict[str, str], list[int]]] = []
@@ -178,12 +195,12 @@ def _read_with_osmium(path: Path) -> OsmData:
             if any(n.ref < 0 for n in refs):
                 waiting.append((kind, way.id, tags, [n.ref for n in refs]))
                 continue
-            nodes = [(n.ref, n.location.lat, n.location.lon) for n in refs if n.location.valid()]
+            nodes = [(n.ref, n.location.lat, n.location.lon) if n.location.valid() else None for n in refs]
             (roads if kind == "road" else buildings).add(way.id, tags, nodes)
         if waiting:
             coords = _node_coords(path, {r for *_, refs in waiting for r in refs})
             for kind, way_id, tags, refs in waiting:
-                nodes = [(r, *coords[r]) for r in refs if r in coords]
+                nodes = [(r, *coords[r]) if r in coords else None for r in refs]
                 (roads if kind == "road" else buildings).add(way_id, tags, nodes)
     except RuntimeError as exc:  # pyosmium reports every parse failure as RuntimeError
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
@@ -243,7 +260,7 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
                 coords[int(el["id"])] = _latlon(el["lat"], el["lon"])
             except (KeyError, TypeError, ValueError) as exc:
                 raise InputError(f"malformed node element #{index} ({exc!r})", path=path) from None
-    roads, buildings = _WayCollector(), _WayCollector()
+    roads, buildings = _WayCollector(split_gaps=True), _WayCollector()
     for index, el in enumerate(elements):
         if not isinstance(el, dict) or el.get("type") != "way":
             continue
@@ -255,10 +272,10 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
             refs = [int(r) for r in el.get("nodes", [])]
             geometry = el.get("geometry")
             if geometry and len(geometry) == len(refs):
-                nodes = [(r, *_latlon(g["lat"], g["lon"])) for r, g in zip(refs, geometry, strict=True)
-                         if g is not None]
+                nodes = [None if g is None else (r, *_latlon(g["lat"], g["lon"]))
+                         for r, g in zip(refs, geometry, strict=True)]
             else:
-                nodes = [(r, *coords[r]) for r in refs if r in coords]
+                nodes = [(r, *coords[r]) if r in coords else None for r in refs]
             way_id = int(el["id"])
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed way element #{index} ({exc!r})", path=path) from None
