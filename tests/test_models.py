@@ -210,6 +210,14 @@ def test_decoding_to_label_units():
     assert pp["num_lanes"].tolist() == [1, 3]
 
 
+def test_paper_lanes_of_a_diverged_output_decode_to_nan_probabilities_not_a_crash():
+    heads = Heads(1, ("num_lanes",), "paper")
+    pred = heads.decode({"num_lanes": torch.tensor([[float("nan")], [float("inf")], [-float("inf")], [2.2]])})
+    assert pred["num_lanes_proba"][:3].isnan().all()
+    assert pred["num_lanes_proba"][3].tolist() == [0.0, 1.0, 0.0] and pred["num_lanes"][3] == 2
+    assert set(pred["num_lanes"].tolist()) <= {1, 2, 3}
+
+
 def test_lanes_decode_to_the_median_which_minimises_the_expected_absolute_error():
     heads = Heads(1, ("num_lanes",), "default")
     proba = torch.tensor([[0.45, 0.35, 0.20], [0.20, 0.35, 0.45], [0.60, 0.10, 0.30], [0.10, 0.30, 0.60],

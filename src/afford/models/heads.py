@@ -155,8 +155,8 @@ class Heads(nn.Module):
         """Raw outputs -> predictions in label units.
 
         ``heading_angle`` degrees in (-180, 180]; ``distance_to_intersection`` metres (>= 0); ``num_lanes`` int64
-        in 1..3 plus ``num_lanes_proba`` ``(N, 3)`` (one-hot of the rounded value in ``paper`` mode);
-        binary tasks the probability of class 1.
+        in 1..3 plus ``num_lanes_proba`` ``(N, 3)`` (one-hot of the rounded value in ``paper`` mode;
+        NaN where the output is not finite, a diverged model); binary tasks the probability of class 1.
         """
         pred: dict[str, torch.Tensor] = {}
         for t in self.tasks:
@@ -172,8 +172,11 @@ class Heads(nn.Module):
             else:
                 n = len(NUM_LANES_CLASSES)
                 if self.loss_mode == "paper":
-                    cls = out[:, 0].round().clamp(1, n).long() - 1
-                    proba = F.one_hot(cls, n).float()
+                    # A NaN cast to int64 is no class at all (one_hot raises): such a row gets NaN
+                    # probabilities, as a diverged default-mode head's softmax gives.
+                    finite = torch.isfinite(out[:, 0])
+                    cls = torch.where(finite, out[:, 0], 1.0).round().clamp(1, n).long() - 1
+                    proba = torch.where(finite[:, None], F.one_hot(cls, n).float(), float("nan"))
                 else:
                     proba = torch.softmax(out, dim=1)
                     cls = (proba.cumsum(dim=1) < 0.5).sum(dim=1).clamp(max=n - 1)
