@@ -141,3 +141,13 @@ def test_a_corrupt_compressed_body_is_retried_then_a_one_line_network_error(srv)
 def test_a_url_without_http_scheme_or_host_is_an_input_error(url):
     with pytest.raises(InputError, match="not a usable URL .*needs http:// or https:// and a host"):
         _client([]).get(url)
+
+
+@pytest.mark.parametrize("code", [404, 500])
+def test_credentials_in_the_url_never_reach_the_message(srv, code):
+    srv.faults("GET", "/x", [Fault.status(code)] * 3)
+    url = srv.url.replace("://", "://me:hunter2@") + "/x?token=secret#part"
+    with pytest.raises(AffordError) as info:
+        _client([], backoff_s=0.001).get(url)
+    assert f"for {srv.url}/x" in str(info.value)
+    assert not any(s in str(info.value) for s in ("hunter2", "me:", "secret", "#part"))

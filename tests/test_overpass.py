@@ -96,3 +96,12 @@ def test_cli_fetch(tmp_path, capsys):
     assert code == 0 and (tmp_path / "m.json").is_file()
     assert main(["osm", "fetch", "--bbox", "bad", "--out", str(tmp_path / "x.json")]) == 2
     assert "four numbers" in capsys.readouterr().err
+
+
+def test_an_answer_that_is_not_json_names_the_server_without_its_credentials(tmp_path):
+    with ReplayServer() as srv:
+        srv.route("POST", "/i", body=b"<html>busy</html>")
+        url = srv.url.replace("://", "://me:hunter2@") + "/i?key=secret"
+        with pytest.raises(NetworkError, match=r"Overpass at http://127\.0\.0\.1:\d+/i did not answer JSON") as info:
+            fetch_overpass(BBOX, tmp_path / "m.json", config=config(url), cache_dir=tmp_path / "c")
+    assert "hunter2" not in str(info.value) and "secret" not in str(info.value)

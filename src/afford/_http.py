@@ -7,7 +7,8 @@ truncated connections, bodies that do not decode (a corrupt gzip stream), 429
 :class:`HTTPStatusError` at once (permanent: not a network problem), and a
 service that cannot be reached becomes :class:`NetworkError` with one line that
 says so. A URL that is not ``http(s)://`` is an :class:`InputError`. Secrets
-passed in ``params`` or ``headers`` are never part of an error message.
+passed in ``params`` or ``headers``, in the URL's query or as its
+``user:password@`` are never part of an error message.
 """
 
 from __future__ import annotations
@@ -254,8 +255,13 @@ def _retry_after_s(value: str | None, *, now: datetime | None = None) -> float |
 
 
 def _redact(url: str) -> str:
-    """The URL without a query string, so tokens never reach a message or a log."""
-    return url.split("?", 1)[0]
+    """The URL without ``user:password@``, query string and fragment, so no credential reaches a message or a log."""
+    base = url.split("#", 1)[0].split("?", 1)[0]
+    scheme, sep, rest = base.partition("://")
+    netloc, slash, path = rest.partition("/")
+    if sep and "@" in netloc:
+        base = f"{scheme}://{netloc.rpartition('@')[2]}{slash}{path}"
+    return base
 
 
 def _snippet(response: httpx.Response, limit: int = 160) -> str:

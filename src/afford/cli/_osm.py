@@ -23,6 +23,7 @@ def fetch(
 
     from rich.console import Console
 
+    from afford._http import _redact
     from afford.osm import OverpassConfig, fetch_overpass
     from afford.osm.overpass import parse_bbox
 
@@ -30,7 +31,7 @@ def fetch(
     cfg = OverpassConfig()
     cfg = dataclasses.replace(cfg, url=url or cfg.url, http=dataclasses.replace(cfg.http, timeout_s=timeout_s, retries=retries))
     console = Console(stderr=True)
-    with console.status(f"asking {cfg.url} for {box}"):
+    with console.status(f"asking {_redact(cfg.url)} for {box}"):
         path = fetch_overpass(box, out, config=cfg, cache_dir=cache_dir)
     console.print(f"wrote {path} ({path.stat().st_size:,} bytes)")
 

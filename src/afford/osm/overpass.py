@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from afford._errors import InputError, NetworkError
-from afford._http import HttpClient, HttpConfig
+from afford._http import HttpClient, HttpConfig, _redact
 from afford._io import write_bytes_atomic
 from afford.osm.reader import overpass_to_osmdata
 
@@ -141,7 +141,7 @@ def _check_answer(raw: bytes, url: str) -> None:
         doc = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError):
         snippet = raw[:120].decode("utf-8", "replace").replace("\n", " ")
-        raise NetworkError(f"Overpass at {url} did not answer JSON (starts {snippet!r})") from None
+        raise NetworkError(f"Overpass at {_redact(url)} did not answer JSON (starts {snippet!r})") from None
     data = overpass_to_osmdata(doc)
     if len(data.roads) == 0 and len(data.buildings) == 0:
         raise InputError("Overpass returned no roads or buildings for this bbox")
