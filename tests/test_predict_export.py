@@ -224,6 +224,18 @@ def test_predict_prints_non_finite_outputs_as_null(run_dir, images, monkeypatch,
     assert isinstance(row["wrong_way"], float)
 
 
+@pytest.mark.parametrize("loss", ["default", "paper"])
+def test_predict_prints_the_lanes_of_a_diverged_head_as_null(tmp_path, images, loss):
+    run = load_run(_write_run(tmp_path / loss, tasks=("num_lanes", "wrong_way"), loss=loss))
+    head = run.model.heads.layers["num_lanes"]
+    with torch.no_grad():
+        head[-1].bias.fill_(float("nan"))
+    rows = predict_images(run, images[:2])
+    assert [r["num_lanes"] for r in rows] == [None, None]
+    assert all(r["num_lanes_proba"] == [None, None, None] and 0 <= r["wrong_way"] <= 1 for r in rows)
+    json.dumps(rows, allow_nan=False)
+
+
 def test_decoded_distances_are_never_negative():
     from afford.models import create_model
 

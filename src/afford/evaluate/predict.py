@@ -19,7 +19,8 @@ probability of class 1, plus ``num_lanes_proba`` ``(N, 3)``.
      "num_lanes_proba": [0.1, 0.6, 0.3]}       # P(1), P(2), P(3 or more); only with num_lanes
 
 Only the run's tasks appear (a run trained on some tasks has only their keys). A value the model
-gives as NaN or infinite (a diverged run) is ``null``, so every line is valid JSON.
+gives as NaN or infinite (a diverged run) is ``null``, so every line is valid JSON; so is
+``num_lanes`` when its probabilities are.
 """
 
 from __future__ import annotations
@@ -120,7 +121,10 @@ def iter_predictions(
                 v = float(preds[task][i])
                 row[task] = None if not np.isfinite(v) else int(v) if task == "num_lanes" else v
             if "num_lanes_proba" in preds:
-                row["num_lanes_proba"] = [float(x) if np.isfinite(x) else None for x in preds["num_lanes_proba"][i]]
+                proba = preds["num_lanes_proba"][i]
+                row["num_lanes_proba"] = [float(x) if np.isfinite(x) else None for x in proba]
+                if not np.isfinite(proba).all():  # the int64 class of NaN logits is a made-up 1
+                    row["num_lanes"] = None
             yield row
 
 
