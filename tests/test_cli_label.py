@@ -62,6 +62,7 @@ BAD_VIEWS = {
     "duplicate": ("view_id,lat,lon,heading_deg\na,60,5.95,0\na,60,5.95,0\n", r"views\.csv:3: view_id 'a' appears more than once"),
     "ragged": ("view_id,lat,lon,heading_deg\na,60,5.95,0,7,8\n", r"views\.csv:2: row has 6 fields, the header has 4"),
     "empty": ("", r"views\.csv: file is empty"),
+    "header_twice": ("view_id,lat,lon,lat,heading_deg\na,60,5.95,60,0\n", r"views\.csv: column\(s\) lat appear more than once"),
     "many": ("view_id,lat,lon,heading_deg\na,x,5.95,0\nb,y,5.95,0\n", r"views\.csv:2: lat 'x' is not a number \(1 more problem"),
 }
 
@@ -92,3 +93,4 @@ def test_bad_maps_exit_2(views_csv, tmp_path, capsys, content, pattern):
     err = capsys.readouterr().err
     assert pattern in err and str(osm) in err and "Traceback" not in err
     assert not out.exists()
+

@@ -59,6 +59,9 @@ def read_view_table(path: str | Path) -> pd.DataFrame:
             raise InputError(f"cannot read Parquet table: {exc}", path=path) from None
         lines = np.arange(1, len(raw) + 1)  # Parquet has no lines: report 1-based rows
     raw.columns = [str(c).strip() for c in raw.columns]
+    twice = sorted(set(raw.columns[raw.columns.duplicated()]))
+    if twice:  # raw[col] would be a table, not a column
+        raise InputError(f"column(s) {', '.join(twice)} appear more than once in the header", path=path)
     missing = [c for c in REQUIRED_VIEW_COLUMNS if c not in raw.columns]
     if missing:
         raise InputError(
