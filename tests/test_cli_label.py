@@ -94,3 +94,13 @@ def test_bad_maps_exit_2(views_csv, tmp_path, capsys, content, pattern):
     assert pattern in err and str(osm) in err and "Traceback" not in err
     assert not out.exists()
 
+
+def test_a_null_view_id_in_parquet_views_is_a_clear_error(osm_file, tmp_path, capsys):
+    views = tmp_path / "views.parquet"
+    rows = pd.DataFrame([view("a", 1.5, -20, 0.0), view("b", 20, 1, 90.0)])
+    rows["view_id"] = pd.array(["a", None], dtype="string")
+    rows.to_parquet(views)
+    out = tmp_path / "labels.csv"
+    assert main(["label", "--osm", str(osm_file), "--views", str(views), "--out", str(out)]) == 2
+    assert re.search(r"views\.parquet:2: view_id is empty", capsys.readouterr().err)
+    assert not out.exists()

@@ -69,7 +69,8 @@ def read_view_table(path: str | Path) -> pd.DataFrame:
             f"(optional {', '.join(OPTIONAL_VIEW_COLUMNS)}), found {', '.join(raw.columns) or 'none'}",
             path=path,
         )
-    out = pd.DataFrame({"view_id": raw["view_id"].astype(str).str.strip()})
+    # a null id (Parquet) stays null through astype(str) in pandas 3: mark it empty like a blank CSV cell
+    out = pd.DataFrame({"view_id": raw["view_id"].astype(str).str.strip().where(raw["view_id"].notna(), "")})
     limits = {"lat": 90.0, "lon": 180.0}
     for col in ("lat", "lon", "heading_deg", "travel_heading_deg"):
         if col not in raw.columns:
