@@ -125,6 +125,15 @@ def test_predict_fails_on_a_bad_file_before_any_output(run_dir, images, tmp_path
     assert "junk.jpg: cannot decode image" in capsys.readouterr().err
 
 
+def test_predict_a_missing_file_or_a_folder_is_one_line_naming_it(run_dir, images, tmp_path, capsys):
+    assert main(["predict", str(run_dir), str(images[0]), str(tmp_path / "gone.jpg")]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and out.err.strip() == f"afford: error: {tmp_path / 'gone.jpg'}: image not found"
+    assert main(["predict", str(run_dir), str(images[0].parent)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"afford: error: {images[0].parent}: is a folder, not an image file; name the images in it (e.g. folder/*.jpg)"
+
+
 # --------------------------------------------------------------------------- export
 
 

@@ -40,11 +40,13 @@ def read_image_chw(path: str | Path) -> np.ndarray:
     """One image file as ``(3, H, W)`` uint8 RGB (OpenCV, via the dataset reader's decoder).
 
     Raises :class:`DataNotFoundError` when the file is missing and
-    :class:`InputError` when it cannot be decoded.
+    :class:`InputError` when it is a folder or cannot be decoded.
     """
     from afford.dataset.reader import decode_image
 
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder, not an image file; name the images in it (e.g. folder/*.jpg)", path=path)
     if not path.is_file():
         raise DataNotFoundError("image not found", path=path)
     return decode_image(path)
