@@ -292,7 +292,7 @@ def test_scene_geometry(maps):
     assert scene.counts["generated_buildings"] > 0 and scene.counts["osm_buildings"] == 0
     assert len(scene.road_index) % 3 == 0 and len(scene.lit_index) % 3 == 0 and len(scene.lit) < len(scene.lit_index)
     # road triangles cover every lane slot (cars drive on asphalt); generated buildings stay off the road
-    road_tris = shapely.polygons(scene.road["pos"][scene.road_index].reshape(-1, 3, 2))
+    road_tris = shapely.polygons((scene.road["pos"][scene.road_index] + scene.origin).reshape(-1, 3, 2))
     union = shapely.union_all(shapely.buffer(road_tris, 0.01))
     assert shapely.contains_xy(union, scene.lane_slots[:, 0], scene.lane_slots[:, 1]).all()
     # the wedge test keeps tiles ahead and drops tiles behind
@@ -371,7 +371,7 @@ def test_kerbs_only_at_the_kerb_not_across_the_road_at_tile_edges(maps):
     tris = scene.lit["pos"][idx].reshape(-1, 3, 3)
     assert len(tris) and (np.isclose(tris[..., 2], 0.0) | np.isclose(tris[..., 2], KERB_M)).all()
     centre = shapely.LineString(net.edge_polyline(0))
-    mid = shapely.points(tris[..., :2].mean(axis=1))
+    mid = shapely.points(tris[..., :2].mean(axis=1) + scene.origin)
     s = shapely.line_locate_point(centre, mid)
     mid = mid[(s > 10.0) & (s < centre.length - 10.0)]  # the rounded dead ends have kerbs across the road
     d = shapely.distance(mid, centre)

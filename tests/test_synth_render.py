@@ -237,3 +237,31 @@ def test_finnish_markings_paint_the_centre_line_yellow(egl, tmp_path):
     assert _yellow_px(views["eu", "two_way"]) == 0  # a white dashed centre line
     assert _yellow_px(views["fi", "two_way"]) > 10  # the same line, yellow
     np.testing.assert_array_equal(views["eu", "one_way"], views["fi", "one_way"])  # dividers and edges stay white
+
+
+def test_a_map_150_km_from_its_frame_centre_renders_as_sharp_as_at_the_centre(egl, tmp_path):
+    """float32 frame metres step 1.6 cm at 150 km: vertices stored that way wobbled, facades and sidewalks smeared.
+
+    The frame 150 km due south on the map's meridian has the same grid north and scale 1 there, so the
+    geometry is the same up to a shift, and so must be the pixels.
+    """
+    from afford.geo import LocalFrame
+    from osm_fixtures import latlon
+
+    b = OsmBuilder()
+    b.node("s", 0, -300), b.node("j", 0, 0), b.node("n", 0, 300), b.node("e", 200, 0)
+    b.way(1, ["s", "j", "n"], highway="primary", lanes="2")
+    b.way(2, ["j", "e"], highway="residential")
+    path = b.write(tmp_path / "far.osm")
+    lat, lon = latlon(1.5, -40.0)
+    views = {}
+    for south_m in (0.0, 150_000.0):
+        net = RoadNetwork.from_file(path, frame=LocalFrame(*latlon(0.0, -south_m)))
+        with SynthSource(net, n_panos=1, seed=0, weather=("clear",), traffic_density=0.5) as src:
+            x, y = (float(v) for v in net.frame.to_xy(lat, lon))
+            traffic = src.scene.traffic_near(x, y, np.random.default_rng(1), density=0.5)
+            yaws = np.array([0.0, 30.0, 180.0]) + float(net.frame.convergence_deg(x, y))
+            views[south_m] = src.renderer.render_views(x, y, yaws, src._lighting(0), traffic, size=(160, 160)).astype(np.int64)
+    assert len(traffic[0]) > 0 and views[0.0].std() > 10  # moving cars, buildings, sidewalks: all that can wobble
+    diff = np.abs(views[150_000.0] - views[0.0])
+    assert diff.mean() < 0.1 and (diff.max(axis=-1) > 40).mean() < 1e-4, diff.mean()

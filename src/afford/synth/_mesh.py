@@ -12,6 +12,10 @@ import numpy as np
 ROAD_DTYPE = np.dtype([("pos", "f4", 2), ("uv", "f4", 2), ("a1", "f4", 4), ("a2", "f4", 4), ("a3", "f4", 4)])
 #: every other static vertex: position, colour, material parameters, material id + parameters.
 LIT_DTYPE = np.dtype([("pos", "f4", 3), ("col", "u1", 4), ("uv", "f4", 4), ("mat", "f4", 4)])
+#: the same with float64 frame positions, while the scene is built: float32 frame metres are 1.6 cm
+#: apart at 150 km from the frame's centre, so the scene packs positions relative to its own origin.
+ROAD_BUILD_DTYPE = np.dtype([("pos", "f8", 2), *((n, ROAD_DTYPE[n]) for n in ROAD_DTYPE.names[1:])])
+LIT_BUILD_DTYPE = np.dtype([("pos", "f8", 3), *((n, LIT_DTYPE[n]) for n in LIT_DTYPE.names[1:])])
 
 # Material ids of LIT_DTYPE["mat"][0]; the fragment shader switches on them.
 PLAIN, FACADE, ROOF, SIDEWALK, GROUND, GLASS, LAMP, FOLIAGE = 0, 1, 2, 3, 4, 5, 6, 7
@@ -95,13 +99,13 @@ def place(tris: np.ndarray, x: np.ndarray, y: np.ndarray, heading_grid_deg: np.n
 
 
 def lit_vertices(tris: np.ndarray, colour: np.ndarray, material: int, uv: np.ndarray | None = None, mat: np.ndarray | None = None) -> np.ndarray:
-    """Pack triangles ``(n, 3, 3)`` into :data:`LIT_DTYPE` vertices ``(3 n,)``.
+    """Pack triangles ``(n, 3, 3)`` into :data:`LIT_BUILD_DTYPE` vertices ``(3 n,)`` (frame metres, float64).
 
     ``colour`` is RGB(A) uint8, one per triangle or one for all; ``uv`` and ``mat`` (material
     parameters ``mat[1:]``) per vertex ``(3 n, 4)`` or omitted (zeros).
     """
     n = len(tris)
-    out = np.zeros(3 * n, dtype=LIT_DTYPE)
+    out = np.zeros(3 * n, dtype=LIT_BUILD_DTYPE)
     out["pos"] = tris.reshape(-1, 3)
     col = np.asarray(colour, dtype=np.uint8)
     if col.shape[-1] == 3:
@@ -118,3 +122,12 @@ def lit_vertices(tris: np.ndarray, colour: np.ndarray, material: int, uv: np.nda
 def _quads(corners: np.ndarray, quads: list[tuple[int, int, int, int]]) -> np.ndarray:
     q = np.asarray(quads)  # two triangles per quad, quad after quad (so slicing drops whole faces)
     return np.stack([corners[q[:, [0, 1, 2]]], corners[q[:, [0, 2, 3]]]], axis=1).reshape(-1, 3, 3)
+
+
+def packed(vertices: np.ndarray, dtype: np.dtype, origin: np.ndarray) -> np.ndarray:
+    """Build-time vertices as GPU vertices of ``dtype``: positions minus ``origin`` ``(x, y)``, then float32."""
+    out = np.empty(len(vertices), dtype=dtype)
+    for name in dtype.names:
+        out[name] = vertices[name]
+    out["pos"][:, :2] = vertices["pos"][:, :2] - np.asarray(origin, dtype=np.float64)
+    return out

@@ -17,7 +17,7 @@ from afford._errors import InputError
 
 WEATHERS: tuple[str, ...] = ("clear", "overcast", "fog", "dusk")
 MARKINGS: tuple[str, ...] = ("us", "eu", "fi")
-RENDERER_VERSION = 3  # bump when the same config would give different pixels
+RENDERER_VERSION = 4  # bump when the same config would give different pixels
 
 
 @dataclass(frozen=True)

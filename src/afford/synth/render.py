@@ -233,7 +233,7 @@ class Renderer:
                      *, size: tuple[int, int] = (227, 227), fov_deg: float = 100.0) -> np.ndarray:
         """Perspective views ``(N, H, W, 3)`` uint8 RGB from ``(x_m, y_m)`` at grid yaws (degrees, pitch 0).
 
-        ``traffic`` is ``(instances (k, 4) float32 x, y, heading_rad, 0; colours (k, 4) uint8)``.
+        ``traffic`` is ``(instances (k, 4) frame x, y, heading_rad, 0; colours (k, 4) uint8)`` (:meth:`Scene.traffic_near`).
         """
         w, h = int(size[0]), int(size[1])
         yaws = np.atleast_1d(np.asarray(yaws_grid_deg, dtype=np.float64))
@@ -253,7 +253,7 @@ class Renderer:
                     fwd, right, up = camera_basis(float(yaw))
                     vp = proj @ view_rotation(fwd, right, up)
                     visible = self.scene.visible_tiles(x_m, y_m, self.config.draw_distance_m, float(yaw), half_fov)
-                    self._draw((i * w, 0, w, h), vp, (x_m, y_m), lighting, *visible, len(traffic[0]))
+                    self._draw((i * w, 0, w, h), vp, self._relative(x_m, y_m), lighting, *visible, len(traffic[0]))
                 img = np.frombuffer(fbo.read(components=3, alignment=1), np.uint8).reshape(h, w * len(chunk), 3)[::-1]
                 out[b0 : b0 + len(chunk)] = img.reshape(h, len(chunk), w, 3).transpose(1, 0, 2, 3)
         return out
@@ -275,7 +275,8 @@ class Renderer:
             for k, (f, r, u) in enumerate(_FACES):
                 vp = proj @ view_rotation(f @ basis, r @ basis, u @ basis)
                 visible = self._face_tiles(k, x_m, y_m, heading_grid_deg)
-                self._draw(((k % 3) * tile, (k // 3) * tile, tile, tile), vp, (x_m, y_m), lighting, *visible, len(traffic[0]))
+                self._draw(((k % 3) * tile, (k // 3) * tile, tile, tile), vp, self._relative(x_m, y_m), lighting, *visible,
+                           len(traffic[0]))  # fmt: skip
             pano = self._fbo((pw, ph))
             pano.use()
             self.ctx.viewport = (0, 0, pw, ph)
@@ -304,7 +305,12 @@ class Renderer:
         if k:
             data = np.zeros(k, dtype=[("i", "f4", 4), ("c", "u1", 4)])
             data["i"], data["c"] = inst[:k], colours[:k]
+            data["i"][:, :2] = np.asarray(inst[:k, :2], np.float64) - self.scene.origin  # float64 until relative
             self.inst.write(data.tobytes())
+
+    def _relative(self, x_m: float, y_m: float) -> tuple[float, float]:
+        """A frame position relative to the scene's origin, as the vertices are (in float64, before float32)."""
+        return float(x_m) - float(self.scene.origin[0]), float(y_m) - float(self.scene.origin[1])
 
     def _draw(self, viewport, vp: np.ndarray, cam_xy, lighting: Lighting, visible: np.ndarray, tile_dist: np.ndarray, n_cars: int) -> None:
         mgl, ctx, s = self._mgl, self.ctx, self.scene

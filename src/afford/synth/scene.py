@@ -10,7 +10,9 @@ testable anywhere), tiled on a square grid so the renderer draws only tiles near
   busier road is painted over a quieter one where they overlap and nothing z-fights.
 * ``lit`` (:data:`~afford.synth._mesh.LIT_DTYPE`): everything else, depth-tested, sorted by tile.
 
-Frame: the network's :class:`~afford.geo.LocalFrame`, x east, y north, z up, metres.
+Frame: the network's :class:`~afford.geo.LocalFrame`, x east, y north, z up, metres; the vertex
+arrays hold positions relative to the scene's ``origin`` (the centre of its tile grid), float32 being
+too coarse for frame metres far from the frame's centre (1.6 cm steps at 150 km).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import shapely
 
 from afford.osm import RoadNetwork
 from afford.synth import _mesh
-from afford.synth._mesh import LIT_DTYPE, ROAD_DTYPE
+from afford.synth._mesh import LIT_BUILD_DTYPE, LIT_DTYPE, ROAD_BUILD_DTYPE, ROAD_DTYPE
 from afford.synth.config import SynthConfig
 from afford.synth.layout import RoadLayout, node_radius
 from afford.synth.poses import point_on_edge
@@ -47,11 +49,13 @@ class Scene:
 
     Attributes
     ----------
+    origin
+        ``(2,)`` float64 frame position ``x, y`` that vertex positions are relative to, metres.
     road, lit, road_index, lit_index
-        Unique vertices (see module docstring) and uint32 triangle lists indexing them; ranges
-        below count index positions (3 per triangle).
+        Unique vertices (see module docstring; positions relative to ``origin``) and uint32 triangle
+        lists indexing them; ranges below count index positions (3 per triangle).
     tile_bbox
-        ``(T, 4)`` ``x0, y0, x1, y1`` of each tile's geometry, metres.
+        ``(T, 4)`` ``x0, y0, x1, y1`` of each tile's geometry, frame metres.
     road_ranges
         ``(R, 4)`` int ``tile, first, count, priority`` into ``road_index``, in drawing order;
         priority 0 is the plain asphalt filling gaps between strips (drawn after them, just below).
@@ -66,6 +70,7 @@ class Scene:
         What was built (buildings, generated buildings, trees...) and how long it took, seconds.
     """
 
+    origin: np.ndarray
     road: np.ndarray
     lit: np.ndarray
     road_index: np.ndarray
@@ -107,7 +112,7 @@ class Scene:
         """Moving cars for one pose: lane slots within ``radius_m``, each taken with probability ``density``.
 
         Slots closer than ``clear_m`` to the camera stay empty (the camera car is there). Returns
-        ``(instances (k, 4) float32: x, y, heading in radians clockwise from grid north, 0;
+        ``(instances (k, 4) float64: frame x, y, heading in radians clockwise from grid north, 0;
         colours (k, 4) uint8)``.
         """
         if self._slot_tree is None:
@@ -120,7 +125,7 @@ class Scene:
         if len(idx):
             d = np.hypot(self.lane_slots[idx, 0] - x_m, self.lane_slots[idx, 1] - y_m)
             idx = idx[d > clear_m]
-        inst = np.zeros((len(idx), 4), np.float32)
+        inst = np.zeros((len(idx), 4))
         inst[:, 0], inst[:, 1] = self.lane_slots[idx, 0], self.lane_slots[idx, 1]
         inst[:, 2] = np.radians(self.lane_slots[idx, 2] + rng.normal(0, 1.5, len(idx)))
         colours = np.full((len(idx), 4), 255, np.uint8)
@@ -168,6 +173,8 @@ def build_scene(network: RoadNetwork, layout: RoadLayout, config: SynthConfig) -
     road, road_ranges = _sort_ranges(road, road_tile, road_priority)
     lit, lit_ranges = _sort_ranges(lit, lit_tile, lit_layer)
     tile_bbox = grid.bboxes(road, road_ranges, lit, lit_ranges)
+    origin = np.array([grid.x0 + grid.nx * grid.size / 2, grid.y0 + grid.ny * grid.size / 2])
+    road, lit = _mesh.packed(road, ROAD_DTYPE, origin), _mesh.packed(lit, LIT_DTYPE, origin)
     counts = {
         "osm_buildings": len(buildings), "generated_buildings": len(generated), "road_triangles": len(road) // 3,
         "lit_triangles": len(lit) // 3, "tiles": len(tile_bbox), "lane_slots": len(slots),
@@ -175,7 +182,7 @@ def build_scene(network: RoadNetwork, layout: RoadLayout, config: SynthConfig) -
     road, road_index = _indexed(road)
     lit, lit_index = _indexed(lit)
     return Scene(
-        road=road, lit=lit, road_index=road_index, lit_index=lit_index, tile_bbox=tile_bbox,
+        origin=origin, road=road, lit=lit, road_index=road_index, lit_index=lit_index, tile_bbox=tile_bbox,
         road_ranges=road_ranges[:, [1, 2, 3, 0]], lit_ranges=lit_ranges[:, [1, 2, 3, 0]], lane_slots=slots,
         slot_lane=slot_lane, counts=counts, build_s=time.perf_counter() - t0,
     )  # fmt: skip
@@ -248,7 +255,7 @@ def _edge_polygons(network: RoadNetwork, c: _Corners, *, widen: tuple[np.ndarray
 
 
 def _road_strips(network: RoadNetwork, layout: RoadLayout, c: _Corners) -> np.ndarray:
-    """Road surface quads (at most ``_PIECE_M`` long) as ROAD_DTYPE triangle vertices, 6 per piece."""
+    """Road surface quads (at most ``_PIECE_M`` long) as ROAD_BUILD_DTYPE triangle vertices, 6 per piece."""
     seg_len = c.u1 - c.u0
     pieces = np.maximum(np.ceil(seg_len / _PIECE_M), 1).astype(np.int64)
     s = np.repeat(np.arange(len(seg_len)), pieces)
@@ -263,7 +270,7 @@ def _road_strips(network: RoadNetwork, layout: RoadLayout, c: _Corners) -> np.nd
     pos = np.stack([pl0, pr0, pr1, pl0, pr1, pl1], axis=1)
     u = np.stack([u0, u0, u1, u0, u1, u1], axis=1)
     v = np.stack([vl, vr, vr, vl, vr, vl], axis=1)
-    out = np.zeros(pos.shape[:2], dtype=ROAD_DTYPE)
+    out = np.zeros(pos.shape[:2], dtype=ROAD_BUILD_DTYPE)
     out["pos"] = pos
     out["uv"] = np.stack([u, v], axis=-1)
     out["a1"], out["a2"], out["a3"] = (a[e][:, None, :] for a in _edge_attributes(network, layout))
@@ -288,10 +295,10 @@ def _priority(layout: RoadLayout, c: _Corners) -> np.ndarray:
 
 # ---------------------------------------------------------------------- ground
 def _tile_ground(box, road_tree, road_area, walk_tree, walk_area):
-    """One tile's plain asphalt (ROAD_DTYPE, under the strips), its ground and sidewalks, and its kerbs (LIT_DTYPE)."""
+    """One tile's plain asphalt (road vertices, under the strips), its ground and sidewalks, and its kerbs (lit vertices)."""
     near_road = road_tree.query(box)
     near_walk = walk_tree.query(box)
-    empty = np.zeros(0, LIT_DTYPE)
+    empty = np.zeros(0, LIT_BUILD_DTYPE)
     if not len(near_walk) and not len(near_road):
         return None, _flat(_triangulate(box), KERB_M, (110, 130, 80), _mesh.GROUND), empty
     road_all = shapely.Polygon()
@@ -308,7 +315,7 @@ def _tile_ground(box, road_tree, road_area, walk_tree, walk_area):
     base = None
     tri = _triangulate(road_u)
     if len(tri):
-        base = np.zeros((len(tri), 3), dtype=ROAD_DTYPE)
+        base = np.zeros((len(tri), 3), dtype=ROAD_BUILD_DTYPE)
         base["pos"] = tri
         base["a3"][..., 2] = _mesh.PLAIN_ASPHALT
         base = base.reshape(-1)
@@ -337,7 +344,7 @@ def _kerbs(lines) -> np.ndarray:
     parts = shapely.get_parts(shapely.line_merge(lines) if not shapely.is_empty(lines) else lines)
     parts = parts[np.isin(shapely.get_type_id(parts), (1, 2))]
     if not len(parts):
-        return np.zeros(0, LIT_DTYPE)
+        return np.zeros(0, LIT_BUILD_DTYPE)
     coords, index = shapely.get_coordinates(parts, return_index=True)
     same = index[1:] == index[:-1]
     a, b = coords[:-1][same], coords[1:][same]
@@ -482,7 +489,7 @@ def _buildings_mesh(buildings: list[_Building], rng: np.random.Generator, *, gen
     No roofs: from a camera 2.5 m up they are never visible (every building is at least 2.5 m tall).
     """
     if not buildings:
-        return np.zeros(0, LIT_DTYPE)
+        return np.zeros(0, LIT_BUILD_DTYPE)
     walls = []
     polys = shapely.orient_polygons(np.array([b.polygon for b in buildings]))  # exteriors CCW, holes CW
     for b, poly in zip(buildings, polys, strict=True):
@@ -602,7 +609,7 @@ _CROWN, _TRUNK = _mesh.icosahedron(1.0), _mesh.prism(0.14, 0.0, 1.0, sides=5)
 def _trees(x, y, rng) -> np.ndarray:
     n = len(x)
     if not n:
-        return np.zeros(0, LIT_DTYPE)
+        return np.zeros(0, LIT_BUILD_DTYPE)
     r = rng.uniform(1.6, 2.8, n)
     h = rng.uniform(2.2, 3.4, n)
     crown = _mesh.place(_CROWN, x, y, rng.uniform(0, 360, n), scale=r)
@@ -624,7 +631,7 @@ _LAMP = _mesh.box(-0.15, 0.15, 1.5, 2.0, 7.15, 7.3, bottom=True)
 
 def _poles(x, y, heading) -> np.ndarray:
     if not len(x):
-        return np.zeros(0, LIT_DTYPE)
+        return np.zeros(0, LIT_BUILD_DTYPE)
     poles = _mesh.place(_POLE, x, y, heading).reshape(-1, 3, 3)
     lamps = _mesh.place(_LAMP, x, y, heading).reshape(-1, 3, 3)
     return np.concatenate([_mesh.lit_vertices(poles, np.array([80, 84, 88], np.uint8), _mesh.PLAIN),
@@ -637,7 +644,7 @@ _CAR, _CAR_PART = _mesh.car()
 def _cars(x, y, heading, rng) -> np.ndarray:
     n = len(x)
     if not n:
-        return np.zeros(0, LIT_DTYPE)
+        return np.zeros(0, LIT_BUILD_DTYPE)
     tris = _mesh.place(_CAR, x, y, heading).reshape(-1, 3, 3)
     body = _CARS[rng.integers(len(_CARS), size=n)]
     colour = np.where((_CAR_PART == 0)[None, :, None], body[:, None, :], np.array([20, 20, 22], np.uint8))

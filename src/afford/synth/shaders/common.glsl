@@ -1,5 +1,6 @@
 // Shared by every program: the per-view uniform block and lighting/fog helpers.
-// World frame: x east, y north, z up, metres; positions reach the GPU relative to the camera.
+// World frame: x east, y north, z up, metres; vertex positions and u_cam are relative to the scene's
+// origin (near the map's centre, so float32 keeps millimetres), and the camera is subtracted before projection.
 layout(std140) uniform Frame {
     mat4 u_vp;          // projection * view rotation (camera-relative positions)
     mat4 u_inv_vp;      // its inverse (sky rays)
