@@ -257,6 +257,14 @@ def test_decoded_distances_are_never_negative():
         assert (pred >= 0).all() and pred[0] == 0 and pred[-1] > 0, loss
 
 
+@pytest.mark.parametrize("n_check", [0, 1])
+def test_export_refuses_a_check_that_leaves_the_dynamic_batch_unchecked(run_dir, tmp_path, n_check):
+    path = tmp_path / "m.onnx"
+    with pytest.raises(InputError, match=rf"n_check must be >= 2 .*, got {n_check}"):
+        export_onnx(load_run(run_dir), path, n_check=n_check)
+    assert not path.exists()
+
+
 def test_export_refuses_a_negative_tolerance_before_loading(run_dir, tmp_path, capsys):
     assert main(["export", str(run_dir), "--onnx", str(tmp_path / "m.onnx"), "--tolerance", "-1"]) == 2
     assert "tolerance must be >= 0, got -1" in capsys.readouterr().err

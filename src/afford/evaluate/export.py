@@ -113,7 +113,8 @@ def export_onnx(
         Largest allowed absolute difference between onnxruntime and PyTorch on any
         output, in label units (degrees on the circle, metres, probabilities).
     n_check
-        Random images in the check batch (a batch of 1 is checked too, for the dynamic axis).
+        Random images in the check batch, at least 2: the graph is traced on one image, so only a
+        larger batch checks the dynamic batch axis (a batch of 1 is checked too).
 
     Returns
     -------
@@ -123,7 +124,7 @@ def export_onnx(
     Raises
     ------
     InputError
-        For an opset outside ``[17, max_opset()]``, a ``path`` that is a folder, or when the outputs
+        For an opset outside ``[17, max_opset()]``, ``n_check`` below 2, a ``path`` that is a folder, or when the outputs
         differ by more than ``tolerance`` (a NaN on one side only counts as an infinite difference).
     """
     import onnx
@@ -133,6 +134,8 @@ def export_onnx(
     from afford import __version__
 
     check_export_args(path, opset=opset, tolerance=tolerance)
+    if n_check < 2:
+        raise InputError(f"n_check must be >= 2 (a batch of 1 leaves the dynamic batch axis unchecked), got {n_check}")
     model = run.model.eval()
     size = int(model.input_size)
     rng = np.random.default_rng(seed)
