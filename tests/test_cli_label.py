@@ -104,3 +104,25 @@ def test_a_null_view_id_in_parquet_views_is_a_clear_error(osm_file, tmp_path, ca
     assert main(["label", "--osm", str(osm_file), "--views", str(views), "--out", str(out)]) == 2
     assert re.search(r"views\.parquet:2: view_id is empty", capsys.readouterr().err)
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "out,pattern",
+    [
+        ("afile/labels.csv", r"labels\.csv: --out cannot be created below .*afile: it is a file"),
+        ("adir.csv", r"adir\.csv: --out names a folder"),
+        ("labels.txt", r"labels\.txt: unknown table format"),
+    ],
+)
+def test_an_unusable_out_is_refused_before_any_work(osm_file, views_csv, tmp_path, capsys, monkeypatch, out, pattern):
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir.csv").mkdir()
+    import afford.osm
+
+    def no_map(*args, **kwargs):
+        raise AssertionError("read the map before checking --out")
+
+    monkeypatch.setattr(afford.osm.RoadNetwork, "from_file", no_map)
+    assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(tmp_path / out)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and re.search(pattern, err), err

@@ -26,9 +26,10 @@ def register(app: typer.Typer) -> None:
         from afford._errors import InputError
         from afford.cli._summary import print_label_summary
         from afford.label import LabelConfig, label_views, summarize
-        from afford.label.io import read_view_table, write_label_table
+        from afford.label.io import check_table_path, read_view_table, write_label_table
         from afford.osm import RoadNetwork
 
+        check_table_path(out)  # before any work: a bad --out must not cost a whole labelling run
         console = Console(stderr=True)
         table = read_view_table(views)
         cfg = LabelConfig()

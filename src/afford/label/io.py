@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path
+from afford._io import atomic_path, file_above
 
 REQUIRED_VIEW_COLUMNS = ("view_id", "lat", "lon", "heading_deg")
 OPTIONAL_VIEW_COLUMNS = ("travel_heading_deg",)
@@ -30,6 +30,21 @@ def _suffix(path: Path) -> str:
     if suffix not in TABLE_SUFFIXES:
         raise InputError("unknown table format: use .csv or .parquet", path=path)
     return suffix
+
+
+def check_table_path(path: str | Path, *, option: str = "--out") -> Path:
+    """``path`` as a Path if a label table can be written there, else :class:`InputError`.
+
+    Cheap (no writing), so a command checks its output before any work: a ``.csv`` or
+    ``.parquet`` name, not an existing folder, in a folder that exists or can be created.
+    """
+    path = Path(path)
+    _suffix(path)
+    if path.is_dir():
+        raise InputError(f"{option} names a folder; give a .csv or .parquet file", path=path)
+    if (blocker := file_above(path)) is not None:
+        raise InputError(f"{option} cannot be created below {blocker}: it is a file, not a folder", path=path)
+    return path
 
 
 def read_view_table(path: str | Path) -> pd.DataFrame:
@@ -143,7 +158,7 @@ def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | 
     ``config`` (the label and road configs) is written beside a CSV as
     ``<name>.config.json`` and into a Parquet file's schema metadata.
     """
-    path = Path(path)
+    path = check_table_path(path, option="the labels file")
     suffix = _suffix(path)
     if suffix == ".csv":
         with atomic_path(path) as tmp:
