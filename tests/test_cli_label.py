@@ -126,3 +126,22 @@ def test_an_unusable_out_is_refused_before_any_work(osm_file, views_csv, tmp_pat
     assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(tmp_path / out)]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and re.search(pattern, err), err
+
+
+@pytest.mark.parametrize(
+    "content,pattern",
+    [
+        (b"\xff\xfe{}", r"cfg\.json: cannot read label config \('utf-8' codec can't decode"),
+        (b"[1, 2]", r"cfg\.json: label config must be a JSON object of thresholds, not list"),
+        (b'"match_radius_m"', r"cfg\.json: label config must be a JSON object of thresholds, not str"),
+    ],
+)
+def test_a_bad_label_config_is_one_line(osm_file, views_csv, tmp_path, capsys, content, pattern):
+    config = tmp_path / "cfg.json"
+    config.write_bytes(content)
+    out = tmp_path / "labels.csv"
+    args = ["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(out), "--config", str(config)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and re.search(pattern, err), err
+    assert not out.exists()

@@ -35,8 +35,15 @@ def register(app: typer.Typer) -> None:
         cfg = LabelConfig()
         if config is not None:
             try:
-                cfg = LabelConfig.from_dict(json.loads(Path(config).read_text(encoding="utf-8")))
-            except (OSError, json.JSONDecodeError, TypeError) as exc:
+                values = json.loads(Path(config).read_text(encoding="utf-8"))
+            except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 text
+                raise InputError(f"cannot read label config ({exc})", path=config) from None
+            if not isinstance(values, dict):
+                raise InputError(f"label config must be a JSON object of thresholds, not {type(values).__name__}",
+                                 path=config)
+            try:
+                cfg = LabelConfig.from_dict(values)
+            except TypeError as exc:
                 raise InputError(f"cannot read label config ({exc})", path=config) from None
         with console.status(f"reading {osm}"):
             network = RoadNetwork.from_file(osm)
