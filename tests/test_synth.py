@@ -349,6 +349,28 @@ def test_source_key_names_the_road_attributes_not_just_the_geometry(tmp_path):
     assert _source_key(network(lanes="2"), cfg) == _source_key(network(lanes="2"), cfg)
 
 
+def test_source_key_names_the_buildings_shape_points_and_node_order(tmp_path):
+    """Same end nodes and way ids, but a building added or raised, a bend moved, the way reversed: other
+    pixels (or other poses), so other panorama ids; a resumed build kept the old map's images under them."""
+    from afford.synth.source import _source_key
+
+    def network(name: str, *, bend: float = 0.0, reverse: bool = False, levels: str | None = None) -> RoadNetwork:
+        b = OsmBuilder()
+        b.node("s", 0, -300), b.node("m", bend, 0), b.node("n", 0, 300)
+        b.way(1, ["n", "m", "s"] if reverse else ["s", "m", "n"], highway="primary", lanes="2")
+        if levels is not None:
+            for k, (east, north) in enumerate([(15, 10), (35, 10), (35, 40), (15, 40)]):
+                b.node(f"b{k}", east, north)
+            b.way(9, ["b0", "b1", "b2", "b3", "b0"], building="yes", **({"building:levels": levels} if levels else {}))
+        return RoadNetwork.from_file(b.write(tmp_path / f"{name}.osm"))
+
+    cfg = SynthConfig()
+    nets = [network("plain"), network("house", levels=""), network("tall", levels="8"), network("bent", bend=4.0),
+            network("reversed", reverse=True)]  # fmt: skip
+    assert len({_source_key(net, cfg) for net in nets}) == len(nets)
+    assert _source_key(network("tall2", levels="8"), cfg) == _source_key(nets[2], cfg)
+
+
 def test_parked_cars_face_the_legal_direction():
     from afford.synth.scene import parked_heading_deg
 

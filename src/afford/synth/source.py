@@ -235,12 +235,25 @@ class SynthSource:
 def _source_key(network: RoadNetwork, config: SynthConfig) -> str:
     """8 hex digits naming (map content, config): panorama ids of different maps or configs never collide.
 
-    The map content includes the road attributes read from tags (lanes, one-way, level, bike lane,
-    class), so a version of afford that reads a tag differently names its panoramas differently.
+    The map content is the road geometry (every segment, in node order, and how the edges join), the
+    building footprints and the tags that set their heights, and the road attributes read from tags
+    (lanes, one-way, level, bike lane, class), so a version of afford that reads a tag differently
+    names its panoramas differently.
     """
     h = hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True).encode())
     h.update(np.ascontiguousarray(network.node_xy).round(3).tobytes())
     h.update(np.ascontiguousarray(network.way_id).tobytes())
+    # shape points and node order move the cameras and the drawn roads as much as the end nodes do
+    for attr in ("edge_u", "edge_v", "edge_way", "edge_seg_offsets"):
+        h.update(np.ascontiguousarray(getattr(network, attr)).astype(np.int64).tobytes())
+    h.update(np.ascontiguousarray(network.seg_xy0).round(3).tobytes())
+    h.update(np.ascontiguousarray(network.seg_xy1).round(3).tobytes())
+    ways = network.buildings
+    if ways is not None and len(ways):  # buildings are drawn (and their heights drawn from the tagged ones)
+        h.update(np.ascontiguousarray(ways.offsets).astype(np.int64).tobytes())
+        h.update(np.column_stack([ways.lat, ways.lon]).round(8).tobytes())
+        heights = [[t.get(k) for k in ("height", "building:height", "building:levels")] for t in ways.tags]
+        h.update(json.dumps(heights).encode())
     # what the roads look like and where cameras may stand: the tag rules can change between versions
     for attr in ("way_oneway", "way_level", "way_lanes_total", "way_lanes_fwd", "way_lanes_bwd", "way_bike_lane"):
         h.update(np.ascontiguousarray(getattr(network, attr)).astype(np.int64).tobytes())
