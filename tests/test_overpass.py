@@ -105,3 +105,15 @@ def test_an_answer_that_is_not_json_names_the_server_without_its_credentials(tmp
         with pytest.raises(NetworkError, match=r"Overpass at http://127\.0\.0\.1:\d+/i did not answer JSON") as info:
             fetch_overpass(BBOX, tmp_path / "m.json", config=config(url), cache_dir=tmp_path / "c")
     assert "hunter2" not in str(info.value) and "secret" not in str(info.value)
+
+
+@pytest.mark.parametrize("out,pattern", [("afile/m.json", r"cannot be created below .*afile: it is a file"),
+                                         ("adir.json", r"adir\.json: output names a folder")])
+def test_an_unusable_output_is_refused_before_asking_overpass(tmp_path, out, pattern):
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir.json").mkdir()
+    with ReplayServer() as srv:
+        srv.route("POST", "/i", json_body=answer())
+        with pytest.raises(InputError, match=pattern):
+            fetch_overpass(BBOX, tmp_path / out, config=config(srv.url + "/i"), cache_dir=tmp_path / "c")
+        assert srv.count("/i") == 0
