@@ -117,3 +117,16 @@ def test_an_unusable_output_is_refused_before_asking_overpass(tmp_path, out, pat
         with pytest.raises(InputError, match=pattern):
             fetch_overpass(BBOX, tmp_path / out, config=config(srv.url + "/i"), cache_dir=tmp_path / "c")
         assert srv.count("/i") == 0
+
+
+def test_a_damaged_cache_entry_is_fetched_again(tmp_path):
+    with ReplayServer() as srv:
+        srv.route("POST", "/i", json_body=answer())
+        cfg = config(srv.url + "/i")
+        fetch_overpass(BBOX, tmp_path / "m.json", config=cfg, cache_dir=tmp_path / "c")
+        (entry,) = (tmp_path / "c").iterdir()
+        entry.write_bytes(entry.read_bytes()[:20])  # cut short, e.g. a full disk or a copy interrupted
+        again = fetch_overpass(BBOX, tmp_path / "again.json", config=cfg, cache_dir=tmp_path / "c")
+        assert srv.count("/i") == 2
+    assert RoadNetwork.from_file(again).way_id.tolist() == [1]
+    assert json.loads(gzip.decompress(entry.read_bytes()))["elements"]  # and the entry repaired

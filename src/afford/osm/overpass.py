@@ -12,6 +12,7 @@ import gzip
 import hashlib
 import json
 import os
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,9 +122,8 @@ def fetch_overpass(
     query = overpass_query(bbox, server_timeout_s=config.server_timeout_s)
     cache_dir = cache_dir or default_cache_dir()
     cached = cache_dir / f"{hashlib.sha256((config.url + query).encode()).hexdigest()[:24]}.json.gz"
-    if cached.is_file():
-        raw = gzip.decompress(cached.read_bytes())
-    else:
+    raw = _read_cached(cached)
+    if raw is None:
         own_client = client is None
         client = client or HttpClient("Overpass", config.http)
         try:
@@ -138,6 +138,14 @@ def fetch_overpass(
     else:
         write_bytes_atomic(out, raw)
     return out
+
+
+def _read_cached(cached: Path) -> bytes | None:
+    """The cached answer, or None when there is none or it does not decompress (then it is fetched again)."""
+    try:
+        return gzip.decompress(cached.read_bytes())
+    except (OSError, EOFError, zlib.error):  # not cached yet, or damaged outside afford (its writes are atomic)
+        return None
 
 
 def _check_answer(raw: bytes, url: str) -> None:
