@@ -145,3 +145,15 @@ def test_a_bad_label_config_is_one_line(osm_file, views_csv, tmp_path, capsys, c
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and re.search(pattern, err), err
     assert not out.exists()
+
+
+def test_a_folder_where_a_file_belongs_says_so(osm_file, views_csv, tmp_path, capsys):
+    folder = tmp_path / "folder.osm"
+    folder.mkdir()
+    out = str(tmp_path / "labels.csv")
+    assert main(["label", "--osm", str(folder), "--views", str(views_csv), "--out", out]) == 2
+    assert re.search(r"folder\.osm: is a folder, not an OSM file", capsys.readouterr().err)
+    views = tmp_path / "views.parquet"
+    views.mkdir()  # a Parquet dataset folder is not a views table here
+    assert main(["label", "--osm", str(osm_file), "--views", str(views), "--out", out]) == 2
+    assert re.search(r"views\.parquet: is a folder, not a views table", capsys.readouterr().err)

@@ -61,6 +61,8 @@ def read_view_table(path: str | Path) -> pd.DataFrame:
         the file, the first bad line and the count of problems.
     """
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder, not a views table (.csv or .parquet)", path=path)
     if not path.is_file():
         raise DataNotFoundError("no such views file", path=path)
     suffix = _suffix(path)

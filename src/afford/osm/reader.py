@@ -153,10 +153,12 @@ def read_osm(path: str | Path) -> OsmData:
     DataNotFoundError
         If the file does not exist.
     InputError
-        If the format is unknown or the file is truncated or corrupt (the
+        If ``path`` is a folder, the format is unknown or the file is truncated or corrupt (the
         message names the file, and the line where the parser reports one).
     """
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder, not an OSM file", path=path)
     if not path.is_file():
         raise DataNotFoundError("no such OSM file", path=path)
     name = path.name.lower()
