@@ -58,8 +58,9 @@ def atomic_open(path: str | Path, mode: str = "w", *, durable: bool = True, **kw
     ``durable`` also fsyncs before the rename (survives an OS crash, not just a
     killed process); thousands of small files (dataset images) skip it.
     """
-    if not any(m in mode for m in "wax"):
-        raise ValueError(f"atomic_open is for writing, got mode {mode!r}")
+    if "a" in mode or not any(m in mode for m in "wx"):
+        # the temporary file starts empty: "a" would replace the file with the appended part alone
+        raise ValueError(f"atomic_open writes a whole new file ('w' or 'x', text or binary), got mode {mode!r}")
     with atomic_path(path) as tmp, open(tmp, mode.replace("x", "w"), **kwargs) as f:
         yield f
         if durable:

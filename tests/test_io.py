@@ -1,0 +1,26 @@
+"""Atomic writes (afford._io)."""
+
+from __future__ import annotations
+
+import pytest
+
+from afford._io import atomic_open
+
+
+@pytest.mark.parametrize("mode", ["a", "ab", "at"])
+def test_atomic_open_refuses_append_which_would_drop_the_old_content(tmp_path, mode):
+    path = tmp_path / "log.txt"
+    path.write_text("first line\n")
+    with pytest.raises(ValueError, match="writes a whole new file"):
+        with atomic_open(path, mode) as f:
+            f.write(b"second line\n" if "b" in mode else "second line\n")
+    assert path.read_text() == "first line\n"  # an append through a fresh temporary file would drop this
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["log.txt"]
+
+
+def test_atomic_open_writes_text_and_binary(tmp_path):
+    with atomic_open(tmp_path / "a.txt", "w", encoding="utf-8") as f:
+        f.write("ok\n")
+    with atomic_open(tmp_path / "b.bin", "xb") as f:
+        f.write(b"\x00\x01")
+    assert (tmp_path / "a.txt").read_text() == "ok\n" and (tmp_path / "b.bin").read_bytes() == b"\x00\x01"
