@@ -93,6 +93,16 @@ def test_views_shape_dtype_not_blank_deterministic(bare, road):
         bare.render_views(i, [0.0], fov_deg=180.0)
 
 
+def test_bad_view_sizes_and_yaws_are_input_errors(bare):
+    # A bare int or a 3-tuple raised TypeError/ValueError from unpacking; a NaN yaw rendered a meaningless image.
+    for size in (227, (227, 227, 3), (0, 10), (16.5, 16)):
+        with pytest.raises(InputError, match="view size must be two integers in 1..8192"):
+            bare.render_views(0, [0.0], size=size)
+    with pytest.raises(InputError, match="view yaws must be finite"):
+        bare.render_views(0, [0.0, float("nan")], size=(16, 16))
+    assert bare.render_views(0, [0.0], size=(np.int64(17), 9)).shape == (1, 9, 17, 3)  # odd sizes, numpy ints
+
+
 def test_full_scene_is_deterministic_and_seed_dependent(egl, road):
     kw = dict(n_panos=3, weather=("dusk", "fog"), size=(64, 32))
     with SynthSource(road, seed=1, **kw) as a, SynthSource(road, seed=1, **kw) as b, SynthSource(road, seed=2, **kw) as c:

@@ -168,11 +168,14 @@ class SynthSource:
         i = self._index(pano)
         if not (0.0 < fov_deg < 180.0):
             raise InputError(f"fov_deg must be in (0, 180), got {fov_deg}")
-        w, h = (int(v) for v in size)
-        if not (1 <= w <= 8192 and 1 <= h <= 8192):
+        dims = tuple(size) if isinstance(size, list | tuple) else ()
+        if not (len(dims) == 2 and all(isinstance(v, int | np.integer) and 1 <= v <= 8192 for v in dims)):
             raise InputError(f"view size must be two integers in 1..8192, got {size!r}")
+        w, h = (int(v) for v in dims)
         p = self.poses
         yaws = np.asarray(yaws_deg, dtype=np.float64).reshape(-1)
+        if not np.isfinite(yaws).all():
+            raise InputError(f"view yaws must be finite degrees, got {yaws_deg!r}")
         grid = self._to_grid(i, yaws + (p.true_heading_deg[i] - p.heading_deg[i]))
         return self.renderer.render_views(p.x_m[i], p.y_m[i], grid, self._lighting(i), self._traffic(i), size=(w, h), fov_deg=fov_deg)
 
