@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -45,6 +46,13 @@ def test_model_of_one_task_has_one_head():
     model = create_model("afford-net", tasks="bike_lane", input_size=64)
     assert model.tasks == ("bike_lane",)
     assert set(model(torch.rand(2, 3, 64, 64))) == {"bike_lane"}
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 48, 48), (2, 3, 64, 48), (2, 1, 64, 64), (3, 64, 64)])
+def test_an_image_of_the_wrong_shape_is_refused_naming_the_expected_one(shape):
+    model = create_model("paper", tasks=("wrong_way",), input_size=64)
+    with pytest.raises(InputError, match=re.escape(f"model 'paper' takes images (N, 3, 64, 64), got {shape}; resize")):
+        model(torch.zeros(shape))
 
 
 def test_paper_model_has_exactly_the_papers_parameter_count():

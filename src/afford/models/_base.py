@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from afford._errors import InputError
 from afford.models.heads import Heads
 
 
@@ -55,6 +56,12 @@ class AffordanceModel(nn.Module):
         The heads run in fp32 even under bf16 autocast: their outputs are label-scale numbers (the
         ``paper`` loss regresses degrees and metres directly), which bf16 would round to 3 digits.
         """
+        size = self.input_size
+        # Else a cryptic matmul shape error in the trunk. Not while tracing (ONNX export): the check
+        # would be a TracerWarning, and its input is the model's own probe.
+        if not torch.jit.is_tracing() and (x.ndim != 4 or tuple(x.shape[1:]) != (3, size, size)):
+            raise InputError(f"model {self.name!r} takes images (N, 3, {size}, {size}), got {tuple(x.shape)}; resize "
+                             "them (afford.dataset.reader.resize_images) or build the model at their size")
         features = self.trunk(x)
         dev = features.device.type
         if dev in ("cpu", "cuda") and torch.is_autocast_enabled(dev):
