@@ -59,3 +59,12 @@ def test_bad_inputs_are_one_line_errors(tiny_map, tmp_path, capsys):
     assert main(["render-sheet", "--osm", str(tiny_map), "--out", str(tmp_path / "x.png"), "--markings", "uk"]) == 2
     assert "--markings must be eu, us, fi or both" in capsys.readouterr().err
     assert not (tmp_path / "x.png").exists()
+
+
+def test_render_sheet_out_must_be_a_png(tiny_map, tmp_path, capsys):
+    # --out sheet.json wrote the PNG there and then the labels' .json over it: the sheet was lost, exit 0.
+    code = main(["render-sheet", "--osm", str(tiny_map), "--out", str(tmp_path / "sheet.json"), "--n", "1", "--size", "32",
+                 "--candidates", "5"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "the contact sheet is a PNG: name it *.png" in err and "sheet.json" in err
+    assert not list(tmp_path.iterdir())

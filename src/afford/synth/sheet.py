@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from afford._errors import InputError
 from afford._io import write_bytes_atomic, write_json_atomic
 from afford.label import LabelConfig, label_views
 from afford.synth.source import SynthSource
@@ -88,9 +89,12 @@ def render_sheet(sources: list[SynthSource], out: str | Path, *, n: int = 12, co
                  size: int = 227, fov_deg: float = 100.0) -> pd.DataFrame:
     """Write a PNG contact sheet of ``n`` views (``size`` px squares, labels below) and a ``.json`` beside it.
 
-    Returns the chosen views with their labels.
+    Returns the chosen views with their labels. Raises :class:`InputError` if ``out`` is not a ``.png``
+    (the ``.json`` beside it would replace a ``.json`` sheet) before rendering anything.
     """
     out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise InputError(f"the contact sheet is a PNG: name it *.png (its labels go to a .json beside it), got {out}")
     chosen = pick_views(sources, n)
     tiles = []
     scale = max(size / 227.0, 0.45) * 0.42
