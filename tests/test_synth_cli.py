@@ -68,3 +68,16 @@ def test_render_sheet_out_must_be_a_png(tiny_map, tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "the contact sheet is a PNG: name it *.png" in err and "sheet.json" in err
     assert not list(tmp_path.iterdir())
+
+
+def test_render_sheet_without_a_usable_view_is_one_line(tmp_path, capsys):
+    # Every view here is ambiguous (a bridge right over the road): a ValueError traceback, not a one-line error.
+    b = OsmBuilder()
+    b.node("s", 0, -200), b.node("n", 0, 200), b.node("s2", 1, -200), b.node("n2", 1, 200)
+    b.way(1, ["s", "n"], highway="primary")
+    b.way(2, ["s2", "n2"], highway="primary", bridge="yes", layer="1")
+    osm = b.write(tmp_path / "stacked.osm")
+    code = main(["render-sheet", "--osm", str(osm), "--out", str(tmp_path / "s.png"), "--n", "2", "--size", "32", "--candidates", "5"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no view of" in err and "stacked.osm could be chosen for the sheet" in err
+    assert not (tmp_path / "s.png").exists()

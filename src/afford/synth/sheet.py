@@ -107,7 +107,10 @@ def render_sheet(sources: list[SynthSource], out: str | Path, *, n: int = 12, co
             cv2.putText(strip, text, (3, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
         tiles.append(np.concatenate([img, strip], axis=0))
     if not tiles:
-        raise ValueError("no view could be chosen for the sheet")
+        maps = ", ".join(sorted({str(src.map_path or "the map") for src in sources}))
+        raise InputError(f"no view of {maps} could be chosen for the sheet: none of the "
+                         f"{sum(len(src) for src in sources)} poses has a view labelled 'ok' (on one road, one level); "
+                         "try more candidate poses")  # fmt: skip
     cols = max(1, min(cols, len(tiles)))
     blank = np.full_like(tiles[0], 255)
     tiles += [blank] * (-len(tiles) % cols)
