@@ -81,3 +81,24 @@ def test_render_sheet_without_a_usable_view_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "no view of" in err and "stacked.osm could be chosen for the sheet" in err
     assert not (tmp_path / "s.png").exists()
+
+
+def test_sheet_labels_use_the_sheet_field_of_view(tiny_map, tmp_path):
+    """A junction is 'ahead' only inside the view rendered: with fov_deg=8 the labels took the default 100 deg."""
+    from afford.label import LabelConfig, label_views
+    from afford.synth import SynthSource
+    from afford.synth.render import RendererUnavailableError, create_context
+    from afford.synth.sheet import render_sheet
+
+    try:
+        create_context().release()
+    except RendererUnavailableError as exc:
+        pytest.skip(f"no EGL OpenGL context on this machine: {exc}")
+    with SynthSource(tiny_map, n_panos=60, seed=0, weather=("clear",), frontage=False, furniture=False, junction_fraction=0.9) as src:
+        chosen = render_sheet([src], tmp_path / "narrow.png", n=6, size=32, fov_deg=8.0)
+        p = src.poses
+        views = pd.DataFrame({"lat": p.lat[chosen["pose"]], "lon": p.lon[chosen["pose"]], "heading_deg": chosen["heading_deg"],
+                              "travel_heading_deg": p.heading_deg[chosen["pose"]]})  # fmt: skip
+    ia = label_views(src.network, views, LabelConfig(fov_half_deg=4.0))["intersection_ahead"].astype("Int64").fillna(-1)
+    assert chosen["intersection_ahead"].astype("Int64").fillna(-1).tolist() == ia.tolist()
+    assert 1 in ia.tolist()

@@ -89,13 +89,16 @@ def render_sheet(sources: list[SynthSource], out: str | Path, *, n: int = 12, co
                  size: int = 227, fov_deg: float = 100.0) -> pd.DataFrame:
     """Write a PNG contact sheet of ``n`` views (``size`` px squares, labels below) and a ``.json`` beside it.
 
+    The labels are the labeller's defaults but for the field of view: a junction is "ahead" within
+    ``fov_deg / 2`` of the view's axis, what the ``fov_deg`` render shows.
+
     Returns the chosen views with their labels. Raises :class:`InputError` if ``out`` is not a ``.png``
     (the ``.json`` beside it would replace a ``.json`` sheet) before rendering anything.
     """
     out = Path(out)
     if out.suffix.lower() != ".png":
         raise InputError(f"the contact sheet is a PNG: name it *.png (its labels go to a .json beside it), got {out}")
-    chosen = pick_views(sources, n)
+    chosen = pick_views(sources, n, label_config=LabelConfig(fov_half_deg=fov_deg / 2.0))
     tiles = []
     scale = max(size / 227.0, 0.45) * 0.42
     for _, row in chosen.iterrows():
