@@ -134,6 +134,10 @@ def test_an_unusable_out_is_refused_before_any_work(osm_file, views_csv, tmp_pat
         (b"\xff\xfe{}", r"cfg\.json: cannot read label config \('utf-8' codec can't decode"),
         (b"[1, 2]", r"cfg\.json: label config must be a JSON object of thresholds, not list"),
         (b'"match_radius_m"', r"cfg\.json: label config must be a JSON object of thresholds, not str"),
+        (b'{"match_radius_m": 5}', r"cfg\.json: unknown label config keys: match_radius_m"),
+        (b'{"max_match_m": "10", "max_lanes": 0}',
+         r"cfg\.json: bad label config: max_match_m must be a finite number >= 0, got '10'; max_lanes must be"),
+        (b'{"drivable_yes_deg": 40}', r"cfg\.json: bad label config: drivable_yes_deg \(40\) must not exceed"),
     ],
 )
 def test_a_bad_label_config_is_one_line(osm_file, views_csv, tmp_path, capsys, content, pattern):

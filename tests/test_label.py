@@ -354,6 +354,22 @@ def test_config_thresholds_are_used(straight):
     assert f.loc[0, "status"] == "ok"
 
 
+@pytest.mark.parametrize("values,pattern", [
+    ({"max_match_m": "10"}, r"max_match_m must be a finite number >= 0, got '10'"),
+    ({"clear_ahead_m": float("nan")}, r"clear_ahead_m must be a finite number >= 0, got nan"),
+    ({"lane_width_m": -3.0}, r"lane_width_m must be a finite number >= 0"),
+    ({"fov_half_deg": True}, r"fov_half_deg must be a finite number >= 0, got True"),
+    ({"max_lanes": 2.5}, r"max_lanes must be an integer >= 1, got 2.5"),
+    ({"unknown_in_junction": "no"}, r"unknown_in_junction must be true or false, got 'no'"),
+    ({"wrong_way_ok_deg": 130.0}, r"wrong_way_ok_deg \(130.0\) must not exceed wrong_way_bad_deg \(120.0\)"),
+])
+def test_config_refuses_values_the_rules_cannot_use(values, pattern):
+    # a JSON config's "10" or null would otherwise reach numpy comparisons deep in label_views
+    with pytest.raises(InputError, match=r"^bad label config: .*" + pattern):
+        LabelConfig.from_dict(values)
+    assert LabelConfig.from_dict({"max_match_m": 12, "max_lanes": 4}).max_match_m == 12  # an int is a number
+
+
 def test_output_columns_order_and_types(straight):
     f = label_views(straight, pd.DataFrame([view("a", 0, 0, 0.0, 0.0), view("b", 30, 0, 0.0)]))
     assert list(f.columns) == [

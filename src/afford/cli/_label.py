@@ -43,8 +43,8 @@ def register(app: typer.Typer) -> None:
                                  path=config)
             try:
                 cfg = LabelConfig.from_dict(values)
-            except TypeError as exc:
-                raise InputError(f"cannot read label config ({exc})", path=config) from None
+            except InputError as exc:  # unknown keys, bad values: name the file
+                raise InputError(exc.reason, path=config) from None
         with console.status(f"reading {osm}"):
             network = RoadNetwork.from_file(osm)
         with console.status(f"labelling {len(table):,} views"):

@@ -99,6 +99,27 @@ class LabelConfig:
     unknown_in_junction: bool = True
     off_axis_warn_deg: float = 45.0
 
+    def __post_init__(self) -> None:
+        problems: list[str] = []
+        for name, field in self.__dataclass_fields__.items():
+            value = getattr(self, name)
+            if field.type == "bool":
+                if not isinstance(value, bool | np.bool_):
+                    problems.append(f"{name} must be true or false, got {value!r}")
+            elif field.type == "int":
+                if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+                    problems.append(f"{name} must be an integer >= 1, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, int | float | np.number) or not np.isfinite(value) \
+                    or value < 0:
+                problems.append(f"{name} must be a finite number >= 0, got {value!r}")
+        if not problems:  # the pairs that bound an unknown band must be in order
+            for low, high in (("wrong_way_ok_deg", "wrong_way_bad_deg"), ("drivable_yes_deg", "drivable_no_deg"),
+                              ("intersection_max_m", "intersection_search_m")):
+                if getattr(self, low) > getattr(self, high):
+                    problems.append(f"{low} ({getattr(self, low)}) must not exceed {high} ({getattr(self, high)})")
+        if problems:
+            raise InputError("bad label config: " + "; ".join(problems))
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
