@@ -151,3 +151,17 @@ def test_credentials_in_the_url_never_reach_the_message(srv, code):
         _client([], backoff_s=0.001).get(url)
     assert f"for {srv.url}/x" in str(info.value)
     assert not any(s in str(info.value) for s in ("hunter2", "me:", "secret", "#part"))
+
+
+@pytest.mark.parametrize("values,pattern", [
+    ({"retries": -1}, r"retries must be an integer >= 0, got -1"),
+    ({"retries": 2.5}, r"retries must be an integer >= 0, got 2.5"),
+    ({"timeout_s": 0}, r"timeout_s must be a finite number > 0, got 0"),
+    ({"timeout_s": float("inf")}, r"timeout_s must be a finite number > 0, got inf"),
+    ({"backoff_s": -1.0, "rate_per_s": float("nan")}, r"backoff_s must be .*; rate_per_s must be a finite number >= 0"),
+])
+def test_config_refuses_values_that_would_misbehave(values, pattern):
+    # retries=-1 made "failed after 0 attempts" without one; an infinite timeout waits forever
+    with pytest.raises(InputError, match=pattern):
+        HttpConfig(**values)
+    assert HttpConfig(timeout_s=5, retries=0, backoff_s=0, rate_per_s=0).retries == 0

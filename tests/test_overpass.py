@@ -96,6 +96,11 @@ def test_cli_fetch(tmp_path, capsys):
     assert code == 0 and (tmp_path / "m.json").is_file()
     assert main(["osm", "fetch", "--bbox", "bad", "--out", str(tmp_path / "x.json")]) == 2
     assert "four numbers" in capsys.readouterr().err
+    bbox = ["--bbox", "59.99,5.94,60.01,5.96", "--out", str(tmp_path / "y.json")]
+    assert main(["osm", "fetch", *bbox, "--retries", "-1"]) == 2  # it said "after 0 attempts" once offline
+    assert "retries must be an integer >= 0, got -1" in capsys.readouterr().err
+    assert main(["osm", "fetch", *bbox, "--timeout", "0"]) == 2
+    assert "timeout_s must be a finite number > 0" in capsys.readouterr().err
 
 
 def test_an_answer_that_is_not_json_names_the_server_without_its_credentials(tmp_path):

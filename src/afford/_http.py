@@ -62,6 +62,18 @@ class HttpConfig:
     rate_per_s: float = 0.0
     user_agent: str = "afford/0.1 (+https://github.com/afford; research)"
 
+    def __post_init__(self) -> None:
+        problems = []
+        if not (isinstance(self.retries, int) and not isinstance(self.retries, bool) and self.retries >= 0):
+            problems.append(f"retries must be an integer >= 0, got {self.retries!r}")
+        for name, low in (("timeout_s", "> 0"), ("backoff_s", ">= 0"), ("max_backoff_s", ">= 0"), ("rate_per_s", ">= 0")):
+            value = getattr(self, name)
+            ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+            if not ok or (value <= 0 if low == "> 0" else value < 0):
+                problems.append(f"{name} must be a finite number {low}, got {value!r}")
+        if problems:
+            raise InputError("; ".join(problems))
+
 
 class HttpClient:
     """A retrying, rate-limited wrapper around :class:`httpx.Client`.
