@@ -5,7 +5,7 @@
 Every candidate trains with the same settings (RMSprop, lr 1e-3 unless labelled, batch 32, no
 augmentation, default losses, fp32 unless labelled bf16, seed 0) on ``make_toy_dataset(n, seed=7, size=128)``; the best-by-val checkpoint is scored on
 the TEST split. Speed is training images/s on this machine's CPU at the candidate's input size
-(a few steps of batch 32, after warm-up). Results go to ``bench/out/design_afford_net.json``.
+(a few steps of batch 32, after warm-up, in the candidate's precision). Results go to ``bench/out/design_afford_net.json``.
 This is not part of ``make bench`` (it takes tens of minutes, the paper model dominating).
 """
 
@@ -52,15 +52,18 @@ CANDIDATES = [  # (label, model, input size, precision, learning rate)
 ]
 
 
-def train_speed(model_name: str, size: int, steps: int = 4, batch: int = 32) -> float:
-    """Training images/s: full forward + backward + RMSprop step on random data."""
+def train_speed(model_name: str, size: int, *, precision: str = "fp32", steps: int = 4, batch: int = 32) -> float:
+    """Training images/s: full forward + backward + RMSprop step on random data, in the candidate's
+    precision (``bf16``: the forward under bf16 autocast, as its training run)."""
     model = create_model(model_name, input_size=size)
     opt = torch.optim.RMSprop(model.parameters(), lr=1e-4)
     x = torch.rand(batch, 3, size, size)
     times = []
     for _ in range(steps + 1):
         t0 = time.perf_counter()
-        loss = sum(v.float().square().mean() for v in model(x).values())
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            out = model(x)
+        loss = sum(v.float().square().mean() for v in out.values())
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -138,7 +141,7 @@ def main() -> int:
         train(dataset, cfg, run_dir, resume=(run_dir / "config.json").is_file(), console=console, progress=False)
         wall = time.perf_counter() - t0
         m = create_model(model, input_size=size)
-        results[label] = {**score(run_dir, dataset), "train_img_s": train_speed(model, size), "wall_s": wall,
+        results[label] = {**score(run_dir, dataset), "train_img_s": train_speed(model, size, precision=precision), "wall_s": wall,
                           "params": count_parameters(m), "gflops": forward_gflops(m)}  # fmt: skip
         results_path.write_text(json.dumps(results, indent=2))
         console.print(label, results[label])
