@@ -1,0 +1,40 @@
+"""The benchmarks' bookkeeping (bench/): which rows they run and the counts their rates use. Never timings."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _bench(name: str):
+    """Import ``bench/<name>.py`` (bench is a folder of scripts, not a package)."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_label_bench_says_why_a_map_is_skipped(tmp_path, monkeypatch):
+    bench_label = _bench("bench_label")
+    monkeypatch.setattr(bench_label, "SHARED", tmp_path)
+    maps, skipped = bench_label._maps()
+    assert "San Francisco (Overpass 8)" not in maps
+    assert any("San Francisco" in why and str(tmp_path) in why for why in skipped)
+    assert len(maps) + len(skipped) == 2  # every map is either labelled or named as skipped
+
+
+def test_label_bench_finds_the_shared_map(tmp_path, monkeypatch):
+    bench_label = _bench("bench_label")
+    sf = tmp_path / "osm-bayarea-osmnx-fixtures" / "overpass" / "overpass-response-8.json.gz"
+    sf.parent.mkdir(parents=True)
+    sf.write_bytes(b"")
+    monkeypatch.setattr(bench_label, "SHARED", tmp_path)
+    maps, skipped = bench_label._maps()
+    assert maps["San Francisco (Overpass 8)"] == sf
+    assert not any("San Francisco" in why for why in skipped)
