@@ -122,7 +122,7 @@ def run(console, quick: bool) -> None:
         table.add_row(f"{latency * 1e3:.0f} ms", f"{ours:.1f}", f"{theirs:.1f}", f"{ours / theirs:.2f}x")
     console.print(table)
     console.print("[dim]Both fetch the same 8 tiles per panorama from 127.0.0.1 and write a JPEG; ours also "
-                  "retries, rate-limits and times out, streetlevel's does not.[/dim]")
+                  "retries and times out, streetlevel's does not (its rate limit is off here: rate_per_s=0).[/dim]")
 
 
 if __name__ == "__main__":
