@@ -38,8 +38,12 @@ def run(console, quick: bool) -> None:
         console.print(f"[yellow]skipped: {exc}[/yellow]")
         return
     renderer_name = src.renderer.ctx.info.get("GL_RENDERER", "?")
+    yaws = lambda i: [src.poses.heading_deg[i] + y for y in YAWS]  # noqa: E731
+    cropper = Cropper(CropConfig())
     src.render_views(0, [0.0])  # warm up shaders
-    src.render_panorama(0)
+    # and the crop path's 8 remap tables (the YAWS relative to the car, the same for every pose), which
+    # the first timed panorama would otherwise build
+    cropper.crop_many(src.render_panorama(0), yaws(0), heading_deg=src.poses.heading_deg[0])
 
     cpu: dict[str, float] = {}
 
@@ -51,10 +55,8 @@ def run(console, quick: bool) -> None:
         cpu[key] = time.process_time() - c
         return time.perf_counter() - t
 
-    yaws = lambda i: [src.poses.heading_deg[i] + y for y in YAWS]  # noqa: E731
     t_batch = timed(lambda i: src.render_views(i, yaws(i)), n_pose, "batch")
     t_single = timed(lambda i: [src.render_views(i, [y]) for y in yaws(i)[:2]], n_pose, "single")
-    cropper = Cropper(CropConfig())
     t_pano = timed(lambda i: src.render_panorama(i), n_pano, "pano")
     t_pano_crop = timed(lambda i: cropper.crop_many(src.render_panorama(i), yaws(i), heading_deg=src.poses.heading_deg[i]), n_pano, "crop")
     n_views = {"batch": n_pose * len(YAWS), "single": n_pose * 2, "pano": n_pano, "crop": n_pano * len(YAWS)}
