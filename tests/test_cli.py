@@ -66,3 +66,18 @@ def test_fetch_and_build_refuse_an_out_that_is_a_file(tmp_path, capsys):
     assert code == 2, err
     assert err.splitlines()[-1] == f"afford: error: {afile}: exists and is not a folder; a dataset is a folder, choose another --out"
     assert afile.read_text() == "x"
+
+
+def test_train_refuses_an_out_that_is_or_lies_below_a_file(tmp_path, capsys):
+    # A file at --out was a FileExistsError traceback (and below a file a NotADirectoryError), after
+    # the dataset had been read.
+    from afford.dataset.synthetic import make_toy_dataset
+
+    ds = make_toy_dataset(tmp_path / "ds", 20, seed=0, size=32)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for out, msg in ((afile, "--out names a file, not a folder"),
+                     (afile / "run", f"--out cannot be created below {afile}: it is a file, not a folder")):
+        assert main(["train", str(ds), "--out", str(out), "--epochs", "1", "--input-size", "32", "-q"]) == 2
+        assert capsys.readouterr().err == f"afford: error: {out}: {msg}\n"
+    assert afile.read_text() == "x"

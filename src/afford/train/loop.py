@@ -48,7 +48,7 @@ from rich.console import Console
 from torch import nn
 
 from afford._errors import InputError
-from afford._io import atomic_open
+from afford._io import atomic_open, check_out_dir
 from afford.dataset.reader import ImageCache, label_arrays, read_views, views_hash
 from afford.models import AffordanceModel, model_entry
 from afford.train.augment import build_augmentation
@@ -130,12 +130,14 @@ def train(
     Raises
     ------
     InputError, DataNotFoundError
-        A bad dataset (no views.parquet, images missing, no split column or no val rows), a run folder
-        that already holds a run without ``resume``, or a config that differs from the run being resumed.
+        A bad dataset (no views.parquet, images missing, no split column or no val rows), an ``out_dir``
+        that is (or lies below) a file, a run folder that already holds a run without ``resume``, or a
+        config that differs from the run being resumed.
     KeyboardInterrupt
         After Ctrl-C, once ``last.pt`` has been written at the current step.
     """
     console = console or Console(stderr=True)
+    check_out_dir(out_dir)  # a file there (or above) was a FileExistsError traceback after reading the dataset
     deadline = None if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
     stored = Path(out_dir) / "config.json"
     if resume and config.precision == "auto" and stored.is_file():
