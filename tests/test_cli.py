@@ -81,3 +81,19 @@ def test_train_refuses_an_out_that_is_or_lies_below_a_file(tmp_path, capsys):
         assert main(["train", str(ds), "--out", str(out), "--epochs", "1", "--input-size", "32", "-q"]) == 2
         assert capsys.readouterr().err == f"afford: error: {out}: {msg}\n"
     assert afile.read_text() == "x"
+
+
+@pytest.mark.parametrize(("option", "value", "msg"), [
+    ("--seed", "-1", "seed must be an integer in 0 .. 2**64 - 1 (torch's range), got -1"),
+    ("--seed", str(2**64), f"seed must be an integer in 0 .. 2**64 - 1 (torch's range), got {2**64}"),
+    ("--checkpoint-minutes", "nan", "checkpoint minutes must be >= 0 (0: off), got nan"),
+    ("--checkpoint-minutes", "-1", "checkpoint minutes must be >= 0 (0: off), got -1.0"),
+    ("--lr", "inf", "learning rate must be finite and > 0, got inf"),
+])
+def test_train_refuses_a_seed_checkpoint_interval_or_lr_it_cannot_use(option, value, msg, tmp_path, capsys):
+    # --seed -1 was a numpy ValueError traceback (2**64 one from torch.manual_seed); --checkpoint-minutes
+    # nan or -1 silently turned mid-epoch checkpoints off; --lr inf trained until the loss was NaN.
+    out = tmp_path / "run"
+    assert main(["train", str(tmp_path / "ds"), "--out", str(out), option, value]) == 2
+    assert capsys.readouterr().err == f"afford: error: {msg}\n"
+    assert not out.exists()

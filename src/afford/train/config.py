@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,12 +126,14 @@ class TrainConfig:
             (self.precision in PRECISIONS, f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"),
             (self.epochs >= 1, f"epochs must be >= 1, got {self.epochs}"),
             (self.batch_size >= 1, f"batch size must be >= 1, got {self.batch_size}"),
-            (self.lr > 0, f"learning rate must be > 0, got {self.lr}"),
+            (0 < self.lr < math.inf, f"learning rate must be finite and > 0, got {self.lr}"),
             (self.l2 >= 0, f"l2 must be >= 0, got {self.l2}"),
             (0 <= self.label_smoothing < 0.5, f"label smoothing must be in [0, 0.5), got {self.label_smoothing}"),
             (self.precise_bn >= 0, f"precise BN batches must be >= 0, got {self.precise_bn}"),
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (self.max_minutes is None or self.max_minutes > 0, f"max minutes must be > 0, got {self.max_minutes}"),
+            (self.checkpoint_minutes >= 0, f"checkpoint minutes must be >= 0 (0: off), got {self.checkpoint_minutes}"),
+            (0 <= self.seed < 2**64, f"seed must be an integer in 0 .. 2**64 - 1 (torch's range), got {self.seed!r}"),
             (self.input_size is None or self.input_size >= 32, f"input size must be >= 32, got {self.input_size}"),
         ]
         bad = [msg for ok, msg in checks if not ok]
