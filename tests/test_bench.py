@@ -38,3 +38,29 @@ def test_label_bench_finds_the_shared_map(tmp_path, monkeypatch):
     maps, skipped = bench_label._maps()
     assert maps["San Francisco (Overpass 8)"] == sf
     assert not any("San Francisco" in why for why in skipped)
+
+
+def test_epoch_bench_counts_the_images_afford_train_steps_over(tmp_path, monkeypatch):
+    """afford_rate's count (every train row of the second epoch but its first batch) is what the loop trains."""
+    import afford.train.loop as loop
+    from afford.dataset.synthetic import make_toy_dataset
+
+    bench_epoch = _bench("bench_epoch")
+    monkeypatch.setattr(bench_epoch, "SIZE", 64)  # small and quick: the counts do not depend on them
+    monkeypatch.setattr(bench_epoch, "BATCH", 8)
+    dataset = make_toy_dataset(tmp_path / "views", 60, seed=0, size=64)
+    n_train = len(bench_epoch._train_rows(dataset)[2])
+    seen: dict[int, list[int]] = {}
+    real = loop._epoch_batches
+
+    def recording(train_rows, epoch, *args):
+        for b, rows in real(train_rows, epoch, *args):
+            seen.setdefault(epoch, []).append(len(rows))
+            yield b, rows
+
+    monkeypatch.setattr(loop, "_epoch_batches", recording)
+    counted = {}
+    monkeypatch.setattr(bench_epoch, "_rate", lambda stamps, per_epoch, images: counted.update(images=images) or 1.0)
+    _, per_epoch = bench_epoch.afford_rate(dataset, tmp_path / "run", n_train=n_train)
+    assert per_epoch == len(seen[1]) > 1
+    assert counted["images"] == sum(seen[1][1:])  # the images trained between the epoch's first and last step
