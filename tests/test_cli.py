@@ -97,3 +97,18 @@ def test_train_refuses_a_seed_checkpoint_interval_or_lr_it_cannot_use(option, va
     assert main(["train", str(tmp_path / "ds"), "--out", str(out), option, value]) == 2
     assert capsys.readouterr().err == f"afford: error: {msg}\n"
     assert not out.exists()
+
+
+def test_show_refuses_an_out_that_is_a_folder_or_lies_below_a_file(tmp_path, capsys):
+    # Both were tracebacks (IsADirectoryError from the rename, FileExistsError from mkdir) after every
+    # view of the sheet had been read and drawn.
+    from afford.dataset.synthetic import make_toy_dataset
+
+    ds = make_toy_dataset(tmp_path / "ds", 12, seed=0, size=32)
+    afile = ds / "views.parquet"
+    for out, msg in ((tmp_path, "--out names a folder; give the file to write"),
+                     (afile / "sheet.png", f"--out cannot be created below {afile}: it is a file, not a folder")):
+        assert main(["show", str(ds), "--n", "4", "--out", str(out)]) == 2
+        assert capsys.readouterr().err == f"afford: error: {out}: {msg}\n"
+    assert main(["show", str(ds), "--n", "4", "--out", str(tmp_path / "sheet.png")]) == 0
+    assert (tmp_path / "sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

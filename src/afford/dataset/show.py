@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path
+from afford._io import atomic_path, check_out_file
 from afford.dataset.reader import read_parquet_file
 
 
@@ -92,8 +92,8 @@ def contact_sheet(
 
 def write_contact_sheet(dataset_dir: str | Path, out: str | Path, **kwargs) -> tuple[Path, pd.DataFrame]:
     """:func:`contact_sheet` written to ``out`` (PNG, atomically); returns the path and the rows shown."""
+    out = check_out_file(out)  # a folder there, or a file above it, before reading any view
     sheet, rows = contact_sheet(dataset_dir, **kwargs)
-    out = Path(out)
     ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
     if not ok:
         raise InputError("cannot encode the contact sheet as PNG", path=out)
