@@ -217,7 +217,8 @@ def run(console, quick: bool) -> None:
                   f"threads count ~{torch.get_num_threads()}; more means other processes shared the cores)")  # fmt: skip
     for path in ("eager", "optimized"):
         ratio = rates[("afford-net", path)] / rates[("paper", path)]
-        console.print(f"afford-net trains {ratio:.0f}x faster than paper ({path}); target >= 10x: {'met' if ratio >= 10 else 'NOT met'}")
+        console.print(f"afford-net (batch {PLAN['afford-net'][plan_key][0]}) trains {ratio:.0f}x faster than paper (batch "
+                      f"{PLAN['paper'][plan_key][0]}, {path}); target >= 10x: {'met' if ratio >= 10 else 'NOT met'}")  # fmt: skip
     gain = rates[("afford-net", "optimized")] / rates[("afford-net", "eager")]
     # What the arithmetic reaches: a training step is ~3 forward passes (forward, grad of input, grad of
     # weights), so a gain that stalls near the CPU's fp32 peak cannot come from layout alone.
