@@ -112,3 +112,14 @@ def test_show_refuses_an_out_that_is_a_folder_or_lies_below_a_file(tmp_path, cap
         assert capsys.readouterr().err == f"afford: error: {out}: {msg}\n"
     assert main(["show", str(ds), "--n", "4", "--out", str(tmp_path / "sheet.png")]) == 0
     assert (tmp_path / "sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32])
+def test_show_refuses_a_seed_pandas_cannot_take(seed, tmp_path, capsys):
+    # It was a ValueError traceback from DataFrame.sample ("Seed must be between 0 and 2**32 - 1").
+    from afford.dataset.synthetic import make_toy_dataset
+
+    ds = make_toy_dataset(tmp_path / "ds", 12, seed=0, size=32)
+    assert main(["show", str(ds), "--n", "4", "--seed", str(seed)]) == 2
+    assert capsys.readouterr().err == f"afford: error: seed must be an integer in 0 .. 2**32 - 1, got {seed}\n"
+    assert not (ds / "contact_sheet.png").exists()

@@ -59,6 +59,8 @@ def contact_sheet(
     """A grid image (RGB uint8) of ``n`` random views (or ``view_ids``) with labels, and the rows shown."""
     if n < 1 or columns < 1:
         raise InputError(f"n and columns must be at least 1, got n={n}, columns={columns}")
+    if not 0 <= seed < 2**32:  # pandas' sample takes numpy's legacy seeds only
+        raise InputError(f"seed must be an integer in 0 .. 2**32 - 1, got {seed}")
     root = Path(dataset_dir)
     path = root / "views.parquet"
     if not path.is_file():
