@@ -123,3 +123,30 @@ def test_show_refuses_a_seed_pandas_cannot_take(seed, tmp_path, capsys):
     assert main(["show", str(ds), "--n", "4", "--seed", str(seed)]) == 2
     assert capsys.readouterr().err == f"afford: error: seed must be an integer in 0 .. 2**32 - 1, got {seed}\n"
     assert not (ds / "contact_sheet.png").exists()
+
+
+def _tiny_osm(tmp_path):
+    from osm_fixtures import OsmBuilder
+
+    b = OsmBuilder()
+    b.node("s", 0, -120), b.node("j", 0, 0), b.node("n", 0, 120), b.node("e", 120, 0)
+    b.way(1, ["s", "j", "n"], highway="secondary", lanes="2")
+    b.way(2, ["j", "e"], highway="residential", oneway="yes")
+    return b.write(tmp_path / "tiny.osm")
+
+
+@pytest.mark.parametrize("command", [["study", "gps-noise", "--n", "20", "--sigmas", "0,1"],
+                                     ["render-sheet", "--n", "1", "--size", "16", "--candidates", "4"]])
+def test_study_and_render_sheet_refuse_an_out_below_a_file_before_the_work(command, tmp_path, capsys):
+    # Both were a FileExistsError traceback once the study had run or the views had been rendered
+    # (gps-noise also an IsADirectoryError for an --out that is a folder).
+    osm = _tiny_osm(tmp_path)
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    out = afile / "out.png"
+    assert main([*command, "--osm", str(osm), "--out", str(out)]) == 2
+    assert capsys.readouterr().err == (f"afford: error: {out}: --out cannot be created below {afile}: "
+                                       "it is a file, not a folder\n")
+    if command[0] == "study":
+        assert main([*command, "--osm", str(osm), "--out", str(tmp_path)]) == 2
+        assert capsys.readouterr().err == f"afford: error: {tmp_path}: --out names a folder; give the file to write\n"

@@ -54,12 +54,14 @@ def gps_noise(
     from rich.console import Console
     from rich.table import Table
 
-    from afford._io import atomic_path
+    from afford._io import atomic_path, check_out_file
     from afford.label import AFFORDANCES
     from afford.osm import RoadNetwork
     from afford.synth.study import gps_noise_study
 
     console = Console(width=max(Console().width, 110))
+    if out is not None:
+        check_out_file(out)  # before the study, not after it
     path = _map_path(osm)
     sig = _floats(sigmas, "--sigmas")
     offs = _floats(yaw_offsets, "--yaw-offsets")
@@ -107,6 +109,7 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from afford._errors import InputError
+        from afford._io import check_out_file
         from afford.osm import RoadNetwork
         from afford.synth import SynthSource
         from afford.synth.sheet import render_sheet
@@ -115,6 +118,7 @@ def register(app: typer.Typer) -> None:
         if styles is None:
             raise InputError(f"--markings must be eu, us, fi or both, got {markings!r}")
         console = Console(stderr=True)
+        check_out_file(out)  # before rendering, not after it
         path = _map_path(osm)
         with console.status(f"reading {path}"):
             network = RoadNetwork.from_file(path)
