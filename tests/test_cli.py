@@ -150,3 +150,15 @@ def test_study_and_render_sheet_refuse_an_out_below_a_file_before_the_work(comma
     if command[0] == "study":
         assert main([*command, "--osm", str(osm), "--out", str(tmp_path)]) == 2
         assert capsys.readouterr().err == f"afford: error: {tmp_path}: --out names a folder; give the file to write\n"
+
+
+@pytest.mark.parametrize(("option", "value", "need"), [
+    ("--sigmas", "0,nan", "finite and >= 0"), ("--sigmas", "inf", "finite and >= 0"),
+    ("--sigmas", "0,-1", "finite and >= 0"), ("--yaw-offsets", "0,nan", "finite"),
+])
+def test_gps_noise_refuses_sigmas_and_yaws_it_cannot_use(option, value, need, tmp_path, capsys):
+    # A NaN or inf sigma (or a NaN yaw) was blamed on the poses ("view 0 (row 0) has lat nan, lon nan,
+    # heading nan: coordinates must be finite"); a negative sigma printed a row "sigma -1" with exit 0.
+    osm = _tiny_osm(tmp_path)
+    assert main(["study", "gps-noise", "--osm", str(osm), "--n", "20", option, value]) == 2
+    assert capsys.readouterr().err == f"afford: error: {option} must be {need}, got {value!r}\n"

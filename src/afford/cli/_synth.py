@@ -22,7 +22,10 @@ def _map_path(osm: str) -> Path:
     return path
 
 
-def _floats(text: str, what: str) -> list[float]:
+def _floats(text: str, what: str, *, minimum: float | None = None) -> list[float]:
+    """Comma-separated finite numbers (each >= ``minimum`` when given), or :class:`InputError`."""
+    import math
+
     from afford._errors import InputError
 
     try:
@@ -31,6 +34,9 @@ def _floats(text: str, what: str) -> list[float]:
         raise InputError(f"{what} must be comma-separated numbers, got {text!r}") from None
     if not values:
         raise InputError(f"{what} is empty")
+    if not all(math.isfinite(v) and (minimum is None or v >= minimum) for v in values):
+        need = "finite" if minimum is None else f"finite and >= {minimum:g}"
+        raise InputError(f"{what} must be {need}, got {text!r}")
     return values
 
 
@@ -62,9 +68,9 @@ def gps_noise(
     console = Console(width=max(Console().width, 110))
     if out is not None:
         check_out_file(out)  # before the study, not after it
-    path = _map_path(osm)
-    sig = _floats(sigmas, "--sigmas")
+    sig = _floats(sigmas, "--sigmas", minimum=0.0)  # a negative sigma only mirrors the noise
     offs = _floats(yaw_offsets, "--yaw-offsets")
+    path = _map_path(osm)
     with console.status(f"reading {path}"):
         network = RoadNetwork.from_file(path)
     with console.status(f"labelling {n:,} poses x {len(offs)} yaws at {len(sig) + 1} noise levels"):
