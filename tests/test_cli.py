@@ -49,7 +49,7 @@ def test_fetch_refuses_a_base_url_without_http_scheme(base_url, tmp_path, capsys
     assert err.startswith("afford: error: --base-url ") and "http:// or https://" in err and len(err.splitlines()) == 1
 
 
-def test_fetch_and_build_refuse_an_out_that_is_a_file(tmp_path, capsys):
+def test_fetch_and_build_refuse_an_out_that_is_or_lies_below_a_file(tmp_path, capsys):
     afile = tmp_path / "afile.txt"
     afile.write_text("x")
     assert main(["fetch", "gsv", "--seed", "abc", "--out", str(afile), "--base-url", "http://127.0.0.1:9"]) == 2
@@ -66,6 +66,10 @@ def test_fetch_and_build_refuse_an_out_that_is_a_file(tmp_path, capsys):
     assert code == 2, err
     assert err.splitlines()[-1] == f"afford: error: {afile}: exists and is not a folder; a dataset is a folder, choose another --out"
     assert afile.read_text() == "x"
+    below = afile / "ds"  # was a NotADirectoryError traceback from mkdir
+    assert main(["build-dataset", "--source", str(tmp_path), "--osm", str(tmp_path / "map.osm"), "--out", str(below)]) == 2
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"afford: error: {below}: cannot be created below {afile}: it is a file, not a folder; choose another --out")
 
 
 def test_train_refuses_an_out_that_is_or_lies_below_a_file(tmp_path, capsys):

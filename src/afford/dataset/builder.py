@@ -33,7 +33,7 @@ import pyarrow.parquet as pq
 
 from afford import __version__
 from afford._errors import InputError
-from afford._io import atomic_path, write_bytes_atomic, write_json_atomic
+from afford._io import atomic_path, file_above, write_bytes_atomic, write_json_atomic
 from afford.dataset.reader import read_parquet_file
 from afford.geo import grid_bearing_deg, wrap_deg
 from afford.imagery.base import Panorama, PanoramaSource, check_pano_id, is_blank_or_partial
@@ -257,6 +257,8 @@ def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
     """Check ``out`` against ``meta``; return ``new``, ``resume`` or ``complete``."""
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a folder; a dataset is a folder, choose another --out", path=out)
+    if (blocker := file_above(out)) is not None:
+        raise InputError(f"cannot be created below {blocker}: it is a file, not a folder; choose another --out", path=out)
     info = out / "dataset.json"
     if info.is_file():
         try:
