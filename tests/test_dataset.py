@@ -337,6 +337,10 @@ def test_a_build_with_no_usable_panorama_is_one_clear_error(world, tmp_path, cap
     assert main(["build-dataset", "--source", str(empty), "--osm", str(osm), "--out", str(out)]) == 2
     assert capsys.readouterr().err.splitlines()[-1] == f"afford: error: {out}: no views built: the source gave no panoramas"
     assert not (out / "views.parquet").exists()
+    # the corrected command builds there (dataset.json was left behind, so it was refused as "a
+    # dataset built with other arguments")
+    assert main(["build-dataset", "--source", str(folder), "--osm", str(osm), "--out", str(out)]) == 0, capsys.readouterr().err
+    assert len(pd.read_parquet(out / "views.parquet")) == 60
     for p in (folder / "panos").iterdir():
         p.with_suffix(".bak").write_bytes(p.read_bytes())
         p.write_bytes(b"not a jpeg")

@@ -395,6 +395,10 @@ def _finish(out: Path, meta: dict[str, Any], result: BuildResult, n_chunks: int,
         skipped += [(s["pano_id"], s["reason"]) for s in json.loads(p.read_text(encoding="utf-8"))]
     if views.empty:  # not a dataset: say why, and keep no chunk, so a rerun after a fix builds afresh
         shutil.rmtree(build, ignore_errors=True)
+        # nor this build's record: the corrected command (another --source, other options) would be
+        # refused as "a dataset built with other arguments"; images/ holds only this build's files
+        shutil.rmtree(out / "images", ignore_errors=True)
+        (out / "dataset.json").unlink(missing_ok=True)
         unread = len(getattr(source, "skipped", ()))
         why = (f"all {len(skipped)} panoramas were skipped (first: {skipped[0][0]}: {skipped[0][1]})" if skipped
                else "the source gave no panoramas" + (f" ({unread} skipped while reading it: see the warnings)" if unread else ""))
