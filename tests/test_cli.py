@@ -166,3 +166,27 @@ def test_gps_noise_refuses_sigmas_and_yaws_it_cannot_use(option, value, need, tm
     osm = _tiny_osm(tmp_path)
     assert main(["study", "gps-noise", "--osm", str(osm), "--n", "20", option, value]) == 2
     assert capsys.readouterr().err == f"afford: error: {option} must be {need}, got {value!r}\n"
+
+
+@pytest.mark.parametrize(("extra", "msg"), [
+    (["--train-minutes", "nan", "--panoramas", "2"], "--train-minutes must be a finite number > 0, got nan"),
+    (["--train-minutes", "-1", "--panoramas", "2"], "--train-minutes must be a finite number > 0, got -1.0"),
+    (["--panoramas", "0"], "--panoramas must be >= 1, got 0"),
+])
+def test_demo_refuses_a_time_bound_or_panorama_count_before_any_work(extra, msg, tmp_path, capsys):
+    # A NaN or negative --train-minutes surfaced only once the dataset was built (minutes of rendering
+    # at the default 1,500 panoramas); --panoramas 0 left a dataset folder behind.
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), *extra]) == 2
+    assert capsys.readouterr().err == f"afford: error: {msg}\n"
+    assert not out.exists()
+
+
+def test_demo_refuses_an_out_that_is_or_lies_below_a_file(tmp_path, capsys):
+    # FileExistsError / NotADirectoryError tracebacks from mkdir.
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for out, msg in ((afile, "--out names a file, not a folder"),
+                     (afile / "demo", f"--out cannot be created below {afile}: it is a file, not a folder")):
+        assert main(["demo", "--out", str(out)]) == 2
+        assert capsys.readouterr().err == f"afford: error: {out}: {msg}\n"

@@ -34,6 +34,7 @@ def register(app: typer.Typer) -> None:
 def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, panoramas: int | None = None,
              markings: str = "fi") -> dict:
     """The demo as a function (tests call it on a tiny scale); returns the evaluation metrics."""
+    import math
     import time
 
     import pandas as pd
@@ -41,7 +42,7 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from afford._errors import InputError
-    from afford._io import atomic_open
+    from afford._io import atomic_open, check_out_dir
     from afford.dataset.builder import BuildConfig, build_dataset
     from afford.dataset.split import SplitConfig, split_dataset
     from afford.evaluate import EvaluateConfig, evaluate
@@ -51,6 +52,12 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
 
     if markings not in MARKINGS:
         raise InputError(f"--markings must be one of {', '.join(MARKINGS)}, got {markings!r}")
+    # Before any work: these were found only after the dataset was built (minutes), or as a traceback.
+    if minutes is not None and not 0 < minutes < math.inf:
+        raise InputError(f"--train-minutes must be a finite number > 0, got {minutes}")
+    if panoramas is not None and panoramas < 1:
+        raise InputError(f"--panoramas must be >= 1, got {panoramas}")
+    check_out_dir(out)
     console = Console(stderr=True)
     plan = dict(QUICK if quick else FULL)
     if minutes is not None:
