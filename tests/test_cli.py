@@ -190,3 +190,14 @@ def test_demo_refuses_an_out_that_is_or_lies_below_a_file(tmp_path, capsys):
                      (afile / "demo", f"--out cannot be created below {afile}: it is a file, not a folder")):
         assert main(["demo", "--out", str(out)]) == 2
         assert capsys.readouterr().err == f"afford: error: {out}: {msg}\n"
+
+
+@pytest.mark.parametrize("near", ["100,2", "nan,2", "10,181"])
+def test_fetch_refuses_a_near_point_outside_wgs84_before_creating_the_crawl(near, tmp_path, capsys):
+    # It was refused only once the crawl folder recorded it, and the corrected --near was then refused
+    # as "this folder holds a different crawl".
+    out = tmp_path / "o"
+    assert main(["fetch", "gsv", "--near", near, "--out", str(out), "--base-url", "http://127.0.0.1:9"]) == 2
+    assert capsys.readouterr().err == (f"afford: error: --near {near!r} is outside WGS84 degrees "
+                                       "(lat in [-90, 90], lon in [-180, 180])\n")
+    assert not out.exists()

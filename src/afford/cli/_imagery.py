@@ -24,6 +24,10 @@ def _latlon(text: str) -> tuple[float, float]:
         lat, lon = (float(p) for p in parts)
     except ValueError:
         raise InputError(f"--near {text!r} is not LAT,LON in degrees") from None
+    # here, not in the crawl: a crawl folder records its --near before seeding, and would then refuse
+    # the corrected command as "a different crawl"
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):  # NaN fails too
+        raise InputError(f"--near {text!r} is outside WGS84 degrees (lat in [-90, 90], lon in [-180, 180])")
     return lat, lon
 
 
