@@ -201,3 +201,21 @@ def test_fetch_refuses_a_near_point_outside_wgs84_before_creating_the_crawl(near
     assert capsys.readouterr().err == (f"afford: error: --near {near!r} is outside WGS84 degrees "
                                        "(lat in [-90, 90], lon in [-180, 180])\n")
     assert not out.exists()
+
+
+@pytest.mark.parametrize(("content", "why"), [
+    (b"x", "Unsupported operand 120"),
+    (b"", "EOFError"),
+    (b"PK\x03\x04 cut short", "PytorchStreamReader failed reading zip archive: not a ZIP archive"),
+])
+def test_a_file_that_is_not_a_checkpoint_is_one_short_line(content, why, tmp_path, capsys):
+    # torch.load's message filled five lines and advised weights_only=False (arbitrary code) as the fix.
+    from afford.dataset.synthetic import make_toy_dataset
+
+    ds = make_toy_dataset(tmp_path / "ds", 20, seed=0, size=32)
+    ckpt = tmp_path / "weights.pt"
+    ckpt.write_bytes(content)
+    code = main(["train", str(ds), "--out", str(tmp_path / "run"), "--init-from", str(ckpt), "--epochs", "1",
+                 "--input-size", "32", "-q"])
+    assert code == 2
+    assert capsys.readouterr().err == f"afford: error: {ckpt}: not an afford checkpoint ({why})\n"

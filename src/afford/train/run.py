@@ -60,12 +60,22 @@ def load_checkpoint(path: str | Path, *, config: TrainConfig | None = None) -> d
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt or foreign pickle
-        raise InputError(f"not an afford checkpoint: {exc}", path=path) from exc
+        raise InputError(f"not an afford checkpoint ({_load_failure(exc)})", path=path) from exc
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise InputError("not an afford checkpoint (no 'model'/'config' entries)", path=path)
     if config is not None:
         check_compatible(TrainConfig.from_dict(ckpt["config"], where=path), config, where=path)
     return ckpt
+
+
+def _load_failure(exc: Exception) -> str:
+    """One line for why ``torch.load`` failed: its message spans paragraphs, and its weights-only
+    preamble advises loading with ``weights_only=False`` (arbitrary code) as the likely fix."""
+    text = str(exc)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1]
+    line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "")
+    return line.split(". ")[0].rstrip(".") if line else type(exc).__name__
 
 
 def check_compatible(found: TrainConfig, expected: TrainConfig, *, where: str | Path) -> None:
