@@ -255,6 +255,23 @@ def test_a_run_without_its_checkpoint_or_with_another_models_gives_one_clear_err
     assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()  # no partial output
 
 
+def test_a_file_given_as_the_run_says_so_in_every_command(tmp_path, toy, capsys):
+    afile = tmp_path / "best.pt"  # a likely slip: the checkpoint instead of its run folder
+    afile.write_bytes(b"x")
+    commands = [
+        ["evaluate", str(afile), "--dataset", str(toy), "--out", str(tmp_path / "r")],
+        ["predict", str(afile), str(tmp_path / "view.jpg")],
+        ["export", str(afile), "--onnx", str(tmp_path / "m.onnx")],
+        ["kitti-heading", str(afile), str(tmp_path / "drive"), "--out", str(tmp_path / "k")],
+    ]
+    for args in commands:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert "best.pt: is a file, not a training run folder" in err and "\n" not in err, (args, err)
+    with pytest.raises(InputError, match="is a file, not a training run folder"):
+        evaluate(afile, toy, out=tmp_path / "r", config=FAST)
+
+
 def test_cli_errors_are_one_line_exit_2(tmp_path, run_dir, toy, capsys):
     assert main(["evaluate", str(tmp_path / "nope"), "--dataset", str(toy), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()

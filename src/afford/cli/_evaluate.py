@@ -62,12 +62,11 @@ def register(app: typer.Typer) -> None:
         """
         import json
 
-        from afford._errors import DataNotFoundError, InputError
+        from afford._errors import InputError
         from afford.evaluate.predict import check_images, iter_predictions
-        from afford.train import load_run
+        from afford.train import check_run_dir, load_run
 
-        if not run.is_dir():
-            raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run)
+        check_run_dir(run)
         if batch_size < 1:
             raise InputError(f"--batch-size must be >= 1, got {batch_size}")
         check_images(images)  # fail on a bad image before loading the model
@@ -86,12 +85,10 @@ def register(app: typer.Typer) -> None:
         """Export RUN to ONNX (dynamic batch, outputs in label units) and check it against PyTorch with onnxruntime."""
         from rich.console import Console
 
-        from afford._errors import DataNotFoundError
         from afford.evaluate.export import check_export_args, export_onnx
-        from afford.train import load_run
+        from afford.train import check_run_dir, load_run
 
-        if not run.is_dir():
-            raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run)
+        check_run_dir(run)
         check_export_args(onnx, opset=opset, tolerance=tolerance)  # before the (slow) load and export
         check = export_onnx(load_run(run, which=which), onnx, opset=opset, tolerance=tolerance)
         Console(stderr=True).print(

@@ -22,7 +22,6 @@ def register(app: typer.Typer) -> None:
         """Does the predicted heading angle turn as the car turns? Compare it, frame by frame, with OXTS yaw and yaw rate."""
         from rich.console import Console
 
-        from afford._errors import DataNotFoundError
         from afford._io import check_out_dir
         from afford.evaluate.kitti import (
             KittiHeadingConfig,
@@ -30,13 +29,12 @@ def register(app: typer.Typer) -> None:
             read_kitti_drive,
             write_study,
         )
-        from afford.train import load_run
+        from afford.train import check_run_dir, load_run
 
         config = KittiHeadingConfig(camera=camera, view_size_px=view_size_px, hfov_deg=hfov_deg,
                                     min_turn_deg=min_turn_deg, which=which)
         check_out_dir(out)
-        if not run.is_dir():
-            raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run)
+        check_run_dir(run)
         kitti = read_kitti_drive(drive, camera=camera)  # bad drive input fails before the model loads
         frames, summary = kitti_heading_study(load_run(run, which=which), kitti, config=config)
         write_study(frames, summary, out)

@@ -558,13 +558,12 @@ def evaluate(
     from afford._io import check_out_dir
     from afford.dataset.reader import images_fingerprint, read_views, views_hash
     from afford.evaluate.overlap import training_overlap
-    from afford.train import load_run
+    from afford.train import check_run_dir, load_run
 
     loaded = run if hasattr(run, "predict") else None
     run_dir = Path(loaded.path) if loaded is not None else Path(run)
     dataset, out = Path(dataset), check_out_dir(out)  # a file there fails now, not after the predictions
-    if not run_dir.is_dir():
-        raise DataNotFoundError("no such run folder (train one with `afford train`)", path=run_dir)
+    check_run_dir(run_dir)
     views = read_views(dataset)
     split_rows = _select_split(views, dataset, config.split)
     rows = split_rows[split_rows["status"] == "ok"].reset_index(drop=True)  # only these have labels (and images)

@@ -7,7 +7,14 @@ augmentations in :mod:`afford.train.augment`, the config in :mod:`afford.train.c
 
 from afford.train.config import AUGMENT_MODES, TrainConfig
 from afford.train.loop import TrainResult, train
-from afford.train.run import Run, TaskEnsemble, check_compatible, load_checkpoint, load_run
+from afford.train.run import (
+    Run,
+    TaskEnsemble,
+    check_compatible,
+    check_run_dir,
+    load_checkpoint,
+    load_run,
+)
 
 __all__ = [
     "AUGMENT_MODES",
@@ -16,6 +23,7 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "check_compatible",
+    "check_run_dir",
     "load_checkpoint",
     "load_run",
     "train",

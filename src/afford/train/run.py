@@ -169,6 +169,16 @@ class Run:
         return {k: torch.cat([p[k] for p in parts]).numpy() for k in parts[0]}
 
 
+def check_run_dir(run_dir: str | Path) -> Path:
+    """``run_dir`` as a :class:`~pathlib.Path` if it is a folder; else one clear error (before slow work)."""
+    root = Path(run_dir)
+    if root.is_file():
+        raise InputError("is a file, not a training run folder (name the folder `afford train --out` wrote)", path=root)
+    if not root.is_dir():
+        raise DataNotFoundError("no such run folder (train one with `afford train`)", path=root)
+    return root
+
+
 def load_run(run_dir: str | Path, which: str = "best") -> Run:
     """Load ``RUN/<which>.pt`` (``best`` or ``last``) for inference: CPU, eval mode.
 
