@@ -872,3 +872,25 @@ def test_collectives_return_only_once_gloo_has_released_the_tensor(tmp_path):
     expected = [float(2 * i + 1) if i % 2 else float(i) for i in range(60)]  # sums of rank+i; rank 0's value
     assert r0["sums"] == expected and r1["sums"] == expected
     assert r0["flags"] == r1["flags"] == [False, False, False, True, False]
+
+
+def test_ddp_with_an_odd_train_split_weighs_every_row_once(tmp_path):
+    """DistributedSampler evens out the shards by repeating a row of the permutation; that copy must add
+    nothing to the loss, so two processes still match one (the same global batches, every row once)."""
+    ds = make_toy_dataset(tmp_path / "toy", 48, seed=8, size=32)
+    views = pd.read_parquet(ds / "views.parquet")
+    train_ok = views.index[(views["split"] == "train") & (views["status"] == "ok")]
+    if len(train_ok) % 2 == 0:  # an odd count: one process holds a padding copy
+        views.loc[train_ok[0], "split"] = "test"
+        views.to_parquet(ds / "views.parquet")
+    cfg = _cfg(model="test-tiny-nobn", tasks=("heading_angle", "bike_lane"), augment="none", epochs=2, batch_size=8,
+               precision="fp32")  # fmt: skip
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
+                                nprocs=2, join=True)  # fmt: skip
+    r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    single = train(ds, cfg, tmp_path / "single", progress=False).model.state_dict()
+    for k in single:
+        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
+    ddp_rows = pd.read_csv(tmp_path / "ddp" / "metrics.csv")
+    one_rows = pd.read_csv(tmp_path / "single" / "metrics.csv")
+    np.testing.assert_allclose(ddp_rows["total"], one_rows["total"], rtol=1e-4)  # the train loss too: every row once

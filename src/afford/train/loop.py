@@ -259,8 +259,12 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                 bar_task = bar.add_task(f"epoch {pos.epoch + 1}/{config.epochs}", total=n_batches, completed=pos.batch)
                 model.train()
                 batches = _epoch_batches(train_rows, pos.epoch, pos.batch, config.seed, dist, local_batch)
+                # DDP: the rows DistributedSampler repeats to even out the shards count once, not twice
+                padding = _epoch_order(train_rows, pos.epoch, config.seed, dist)[1]
                 for b, rows, pixels in _read_batches(cache, batches, config.workers, cuda):
                     x, targets, known = _to_device(pixels, labels, rows, device, cuda)
+                    if len(padding):
+                        known = _unknown_where(known, rows, padding)
                     torch.manual_seed(_step_seed(config.seed, pos.epoch, b, dist.rank))  # same randomness on resume
                     if augment is not None:
                         x = augment(x)
@@ -467,16 +471,34 @@ def _epoch_batches(train_rows, epoch, first, seed, dist, local_batch) -> Iterato
     The permutation is ``DistributedSampler``'s (seeded by a hash of ``seed``, plus ``epoch``), so it is
     the same on every resume; rows within a batch are sorted for memmap locality.
     """
+    order, _ = _epoch_order(train_rows, epoch, seed, dist)
+    n = _n_batches(len(order), local_batch)
+    for b in range(first, n):
+        stop = len(order) if b == n - 1 else (b + 1) * local_batch
+        yield b, np.sort(order[b * local_batch : stop])
+
+
+def _epoch_order(train_rows, epoch, seed, dist) -> tuple[np.ndarray, np.ndarray]:
+    """This process's rows of ``epoch``'s permutation, and those of them that are padding copies.
+
+    ``DistributedSampler`` makes every shard ``ceil(N / world)`` long by appending the permutation's
+    first rows again; this process's ``j``-th row is global position ``rank + j * world``, a copy where
+    that is ``>= N``. One process: no copies.
+    """
     sampler = torch.utils.data.DistributedSampler(  # it seeds with seed + epoch: mix the run's seed first,
         range(len(train_rows)), num_replicas=dist.world, rank=dist.rank, shuffle=True,  # or seed s + 1 would
         seed=int(np.random.SeedSequence([seed, 0x5A]).generate_state(1)[0] >> 1),  # replay seed s one epoch later
     )
     sampler.set_epoch(epoch)
     order = train_rows[np.fromiter(iter(sampler), dtype=np.int64)]
-    n = _n_batches(len(order), local_batch)
-    for b in range(first, n):
-        stop = len(order) if b == n - 1 else (b + 1) * local_batch
-        yield b, np.sort(order[b * local_batch : stop])
+    copy = dist.rank + np.arange(len(order)) * dist.world >= len(train_rows)
+    return order, order[copy]
+
+
+def _unknown_where(known: dict[str, torch.Tensor], rows: np.ndarray, padding: np.ndarray) -> dict[str, torch.Tensor]:
+    """``known`` with the padding copies among ``rows`` made unknown: they run forward, weigh nothing."""
+    keep = torch.from_numpy(~np.isin(rows, padding)).to(next(iter(known.values())).device)
+    return {t: k & keep for t, k in known.items()}
 
 
 def _n_batches(n_rows: int, batch: int) -> int:
