@@ -450,3 +450,13 @@ def test_real_sf_folder(sf_panos):
     # The link graph is mostly internal: most links point at panoramas in the folder.
     links = [link.pano_id for ls in src.links.values() for link in ls]
     assert sum(pid in src for pid in links) / len(links) > 0.9
+
+
+def test_a_sidecar_that_is_not_utf8_is_one_error_naming_it(tmp_path):
+    # A Latin-1 panoramas.csv (an address "Café St" saved by a spreadsheet) raised UnicodeDecodeError
+    # from the header read: the file's first block is decoded before any row, outside the row guard.
+    root = _sidecar_folder(tmp_path)
+    (root / "panoramas.csv").write_bytes(b"pano_id,image,lat,lon,heading_deg,address\n"
+                                         b"p1,img/one.jpg,1,2,3,Caf\xe9 St\n")
+    with pytest.raises(InputError, match=r"panoramas.csv:1: malformed CSV \(a sidecar is UTF-8\)"):
+        LocalFolderSource(root)

@@ -288,7 +288,11 @@ def _sidecar_rows(path: Path) -> Iterator[tuple[int, Mapping[str, Any]]]:
             raise InputError(f"cannot read: {exc.strerror or exc}", path=path) from None
         with f:
             reader = csv.DictReader(f)
-            missing = [c for c in SIDECAR_REQUIRED if c not in (reader.fieldnames or ())]
+            try:  # the header read decodes the file's first block: a Latin-1 byte there fails here
+                fieldnames = reader.fieldnames or ()
+            except (csv.Error, UnicodeDecodeError) as exc:
+                raise InputError(f"malformed CSV (a sidecar is UTF-8): {exc}", path=path, line=1) from None
+            missing = [c for c in SIDECAR_REQUIRED if c not in fieldnames]
             if missing:
                 raise InputError(
                     f"missing column(s) {', '.join(missing)}; a sidecar needs {', '.join(SIDECAR_REQUIRED)}",
@@ -299,7 +303,7 @@ def _sidecar_rows(path: Path) -> Iterator[tuple[int, Mapping[str, Any]]]:
                 for row in reader:
                     yield reader.line_num, row
             except (csv.Error, UnicodeDecodeError) as exc:
-                raise InputError(f"malformed CSV: {exc}", path=path, line=reader.line_num) from None
+                raise InputError(f"malformed CSV (a sidecar is UTF-8): {exc}", path=path, line=reader.line_num) from None
         return
     try:
         doc = json.loads(path.read_bytes())
