@@ -25,7 +25,9 @@ rotation +-22 deg, shifts +-20 % of the side, shear +-0.2 deg (degrees since the
 earlier versions read radians, 0.2 rad = 11.5 deg, and the paper does not say which it used), independent x/y
 zoom factors in [0.8, 1.2] that, as in Keras, scale OUTPUT to input coordinates (1.2 shrinks the
 content to 1/1.2 = 0.83, 0.8 enlarges it 1.25x), bilinear, nearest-edge fill; labels are left
-unchanged, as in the paper, although the shift and rotation make ``heading_angle`` wrong.
+unchanged, as in the paper, although the horizontal shift makes ``heading_angle`` wrong (20 % of the width
+turns the view by ``atan(0.4 tan 50 deg)`` = 25.5 deg) and zoom and vertical shift change the distance cues;
+the rotation alone is a camera roll, which keeps the labels (as in ``label-safe``).
 """
 
 from __future__ import annotations
