@@ -153,6 +153,22 @@ def test_image_cache_is_rebuilt_when_the_parquet_changes(tmp_path):
     assert len(new) == int((views["status"] == "ok").sum())
 
 
+def test_a_resplit_reuses_the_image_cache(tmp_path, monkeypatch):
+    # afford split rewrites views.parquet (its split column only): the pixels are the same
+    from afford.dataset.split import SplitConfig, split_dataset
+
+    ds = make_toy_dataset(tmp_path / "d", 30, seed=2, size=32)
+    first = ImageCache(ds, size=32, progress=False)  # the size given, as training does: nothing to decode
+    before = views_hash(ds)
+    split_dataset(ds, SplitConfig(by="random", test_fraction=0.5, val_fraction=0.0, seed=7))
+    assert views_hash(ds) != before
+    import afford.dataset.reader as reader
+
+    monkeypatch.setattr(reader, "decode_image", lambda *a, **k: pytest.fail("the cache was decoded again"))
+    again = ImageCache(ds, size=32, progress=False)
+    assert again.path == first.path and np.array_equal(again.array, first.array)
+
+
 def test_image_cache_is_rebuilt_when_an_image_changes_in_place(tmp_path):
     # views.parquet stays byte-identical (faces blurred, or a rebuild with other crop settings)
 

@@ -211,9 +211,10 @@ class ImageCache:
     """Every ``status == "ok"`` view's image, decoded once into a uint8 ``(N, 3, S, S)`` RGB memmap.
 
     Row ``i`` of :attr:`array` is row ``i`` of :attr:`views` (the ok rows of ``views.parquet`` in file
-    order). The file is ``<cache_dir>/images_<S>px_<hash>.npy``, keyed by the size, views.parquet's
-    content hash and :func:`images_fingerprint` (dataset.json and each image's size and mtime): a
-    changed parquet or image builds a new file (and deletes the stale one of that size); concurrent
+    order). The file is ``<cache_dir>/images_<S>px_<hash>.npy``, keyed by the size and
+    :func:`images_fingerprint` (dataset.json, and the ok rows' image paths in order with each file's
+    size and mtime): other ok rows or a changed image build a new file (and delete the stale one of
+    that size), while a re-split, which changes only the split column, reuses it; concurrent
     jobs on one dataset take turns through a lock file, the later one reusing the earlier's. The
     build writes a ``.partial`` file and records its progress every 512 images, so an interrupted build
     resumes where it stopped; the final name appears only when complete (rename).
@@ -247,8 +248,10 @@ class ImageCache:
         self.root = Path(dataset_dir)
         all_views = read_views(self.root, tasks=()) if views is None else views
         self.views = all_views[all_views["status"] == "ok"].reset_index(drop=True)
-        # the cache is keyed by the views AND the image files, so rebuilt or edited images are re-read
-        self.digest = hashlib.sha256((views_hash(self.root) + images_fingerprint(self.root, all_views)).encode()).hexdigest()
+        # Keyed by what the pixels depend on: the ok rows' images in order and those files (edited or
+        # rebuilt images are re-read), not the whole views.parquet, so a re-split (only the split column
+        # changes) keeps the cache instead of decoding every image again.
+        self.digest = images_fingerprint(self.root, all_views)
         if size is None:
             size = self._stored_size()
         self.size = int(size)
