@@ -839,6 +839,43 @@ def test_ddp_resume_mid_epoch_keeps_every_process_train_loss(tmp_path):
     pd.testing.assert_frame_equal(cut, full, rtol=1e-5)
 
 
+def _ddp_diverging_worker(rank, world, port, dataset, out, cfg_dict, result_dir):
+    """A DDP process whose share of the loss turns NaN at step 10 on rank 1 only; writes how it ended."""
+    import afford.train.loop as loop
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))  # fmt: skip
+    torch.set_num_threads(1)
+    calls, means = [], loop._global_batch_means
+
+    def poisoned(losses, known, dist):
+        out = means(losses, known, dist)
+        calls.append(1)
+        if rank == 1 and len(calls) == 10:  # the 10th step: the loop reads the loss there
+            out = {k: v * float("nan") for k, v in out.items()}
+        return out
+
+    loop._global_batch_means = poisoned
+    try:
+        train(dataset, TrainConfig.from_dict(cfg_dict), out, progress=False)
+        ended = "finished"
+    except Exception as exc:  # noqa: BLE001 - the test compares how each process ended
+        ended = f"{type(exc).__name__}: {exc}"
+    (result_dir / f"rank{rank}.txt").write_text(ended)
+
+
+def test_ddp_a_loss_that_is_not_finite_on_one_process_stops_every_process_cleanly(tmp_path):
+    ds = make_toy_dataset(tmp_path / "toy", 48, seed=8, size=32)
+    cfg = _cfg(model="test-tiny-nobn", tasks=("heading_angle", "bike_lane"), augment="none", epochs=6, batch_size=4,
+               precision="fp32")  # fmt: skip
+    torch.multiprocessing.spawn(_ddp_diverging_worker, nprocs=2, join=True,
+                                args=(2, _free_port(), ds, tmp_path / "run", cfg.to_dict(), tmp_path))  # fmt: skip
+    ends = [(tmp_path / f"rank{r}.txt").read_text() for r in (0, 1)]
+    assert "training diverged: the training loss is nan at step 10" in ends[1], ends
+    assert "training diverged: the training loss is not finite on another process at step 10" in ends[0], ends
+    assert torch.isfinite(torch.cat([v.flatten() for v in _weights(tmp_path / "run" / "last.pt").values()])).all()
+
+
 def _collective_worker(rank, world, port, result_dir):
     """Collectives through the training loop's _Distributed, with DDP alive (it keeps the group's threads)."""
     from afford.train.loop import _Distributed

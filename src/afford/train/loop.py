@@ -281,8 +281,11 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                     bar.update(bar_task, completed=pos.batch)
                     if pos.step % 10 == 0:  # reading the loss waits for the device: not every step
                         value = float(total.detach())
-                        if not math.isfinite(value):  # the same on every process (global-batch losses)
-                            raise diverged(f"the training loss is {value}")
+                        # Under DDP each process holds its own share of the global-batch loss: agree, or
+                        # one process alone would stop and the others fail in their next collective.
+                        if dist.any(not math.isfinite(value)):
+                            raise diverged(f"the training loss is {value}" if not math.isfinite(value)
+                                           else "the training loss is not finite on another process")
                         bar.update(bar_task, description=f"epoch {pos.epoch + 1}/{config.epochs} loss {value:.4f}")
                         if writer is not None:
                             writer.add_scalar("train/total_loss_step", value, pos.step)
