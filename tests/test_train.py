@@ -147,6 +147,13 @@ def test_load_run_predicts_in_label_units(full_run, small):
     assert all(np.allclose(same[k], pred[k], atol=1e-4) for k in pred)  # batch size may change float rounding
     with pytest.raises(InputError, match=r"expected uint8 images \(N, 3, H, W\)"):
         run.predict(images.astype(np.float32))
+    with pytest.raises(InputError, match=r"batch size must be >= 1, got 0"):  # was a range() traceback
+        run.predict(images, batch_size=0)
+
+
+def test_config_refuses_a_negative_checkpoint_step_interval():
+    with pytest.raises(InputError, match=r"checkpoint every must be >= 0 steps \(0: off\), got -5"):
+        TrainConfig(checkpoint_every=-5)  # it was taken silently as "off"
 
 
 # ----------------------------------------------------------------------------- resume

@@ -133,6 +133,7 @@ class TrainConfig:
             (self.workers >= 0, f"workers must be >= 0, got {self.workers}"),
             (self.max_minutes is None or self.max_minutes > 0, f"max minutes must be > 0, got {self.max_minutes}"),
             (self.checkpoint_minutes >= 0, f"checkpoint minutes must be >= 0 (0: off), got {self.checkpoint_minutes}"),
+            (self.checkpoint_every >= 0, f"checkpoint every must be >= 0 steps (0: off), got {self.checkpoint_every}"),
             (0 <= self.seed < 2**64, f"seed must be an integer in 0 .. 2**64 - 1 (torch's range), got {self.seed!r}"),
             (self.input_size is None or self.input_size >= 32, f"input size must be >= 32, got {self.input_size}"),
         ]

@@ -160,6 +160,8 @@ class Run:
         ``heading_angle`` degrees in (-180, 180]; ``distance_to_intersection`` metres; ``num_lanes`` int
         1..3 and ``num_lanes_proba`` ``(N, 3)``; binary tasks the probability of class 1 in [0, 1].
         """
+        if int(batch_size) < 1:
+            raise InputError(f"batch size must be >= 1, got {batch_size}")
         parts: list[dict[str, torch.Tensor]] = []
         for start in range(0, len(images), batch_size):
             x = self.preprocess(images[start : start + batch_size])
