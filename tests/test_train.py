@@ -319,23 +319,29 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _ddp_matches_one_process(ds, cfg, tmp_path) -> dict[str, torch.Tensor]:
+    """Train ``cfg`` on two gloo processes and on one; assert equal weights; return rank 0's."""
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
+                                nprocs=2, join=True)  # fmt: skip
+    r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    single = train(ds, cfg, tmp_path / "single", progress=False).model.state_dict()
+    for k in single:
+        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
+    return r0
+
+
 def test_ddp_two_gloo_processes_agree_and_match_one_process(tmp_path):
     ds = make_toy_dataset(tmp_path / "toy", 48, seed=8, size=32)
     views = pd.read_parquet(ds / "views.parquet")
     train_ok = views.index[(views["split"] == "train") & (views["status"] == "ok")]
-    if len(train_ok) % 2:  # equal shards: DistributedSampler would otherwise repeat a sample
+    if len(train_ok) % 2:  # equal shards (an odd split has its own test below)
         views.loc[train_ok[0], "split"] = "test"
         views.to_parquet(ds / "views.parquet")
     # tasks whose labels are always known, so each rank's mean loss averages to the global one
     cfg = _cfg(model="test-tiny-nobn", tasks=("heading_angle", "bike_lane"), augment="none", epochs=2, batch_size=8,
                precision="fp32")  # bf16 rounding would depend on how the batch is split
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
-                                nprocs=2, join=True)  # fmt: skip
-    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
-    assert _same(r0, r1)  # all-reduced gradients: identical replicas
-    single = train(ds, cfg, tmp_path / "single", progress=False).model.state_dict()
-    for k in single:
-        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
+    r0 = _ddp_matches_one_process(ds, cfg, tmp_path)
+    assert _same(r0, torch.load(tmp_path / "rank1.pt", weights_only=True))  # all-reduced gradients: identical replicas
     assert _same(_weights(tmp_path / "ddp" / "last.pt"), r0)  # rank 0 wrote the checkpoint
 
 
@@ -632,12 +638,7 @@ def test_ddp_masked_tasks_weigh_every_known_label_equally(tmp_path):
     assert 0 < known.mean() < 1  # the masked case this test is about
     cfg = _cfg(model="test-tiny-nobn", tasks=("heading_angle", "distance_to_intersection", "num_lanes"),
                augment="none", epochs=2, batch_size=8, precision="fp32")  # fmt: skip
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
-                                nprocs=2, join=True)  # fmt: skip
-    r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
-    single = train(ds, cfg, tmp_path / "single", progress=False).model.state_dict()
-    for k in single:
-        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
+    _ddp_matches_one_process(ds, cfg, tmp_path)
 
 
 def test_ddp_single_task_run_and_shared_batchnorm_statistics(tmp_path):
@@ -929,12 +930,7 @@ def test_ddp_with_an_odd_train_split_weighs_every_row_once(tmp_path):
         views.to_parquet(ds / "views.parquet")
     cfg = _cfg(model="test-tiny-nobn", tasks=("heading_angle", "bike_lane"), augment="none", epochs=2, batch_size=8,
                precision="fp32")  # fmt: skip
-    torch.multiprocessing.spawn(_ddp_worker, args=(2, _free_port(), ds, tmp_path / "ddp", cfg.to_dict(), tmp_path),
-                                nprocs=2, join=True)  # fmt: skip
-    r0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
-    single = train(ds, cfg, tmp_path / "single", progress=False).model.state_dict()
-    for k in single:
-        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-5)
+    _ddp_matches_one_process(ds, cfg, tmp_path)
     ddp_rows = pd.read_csv(tmp_path / "ddp" / "metrics.csv")
     one_rows = pd.read_csv(tmp_path / "single" / "metrics.csv")
     np.testing.assert_allclose(ddp_rows["total"], one_rows["total"], rtol=1e-4)  # the train loss too: every row once
