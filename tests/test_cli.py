@@ -111,7 +111,8 @@ def test_show_refuses_an_out_that_is_a_folder_or_lies_below_a_file(tmp_path, cap
     ds = make_toy_dataset(tmp_path / "ds", 12, seed=0, size=32)
     afile = ds / "views.parquet"
     for out, msg in ((tmp_path, "--out names a folder; give the file to write"),
-                     (afile / "sheet.png", f"--out cannot be created below {afile}: it is a file, not a folder")):
+                     (afile / "sheet.png", f"--out cannot be created below {afile}: it is a file, not a folder"),
+                     (tmp_path / "sheet.txt", "--out must name a .png file (the contact sheet is a PNG)")):
         assert main(["show", str(ds), "--n", "4", "--out", str(out)]) == 2
         assert capsys.readouterr().err == f"afford: error: {out}: {msg}\n"
     assert main(["show", str(ds), "--n", "4", "--out", str(tmp_path / "sheet.png")]) == 0

@@ -95,6 +95,8 @@ def contact_sheet(
 def write_contact_sheet(dataset_dir: str | Path, out: str | Path, **kwargs) -> tuple[Path, pd.DataFrame]:
     """:func:`contact_sheet` written to ``out`` (PNG, atomically); returns the path and the rows shown."""
     out = check_out_file(out)  # a folder there, or a file above it, before reading any view
+    if out.suffix.lower() != ".png":  # the sheet is PNG bytes: another name would mislabel them
+        raise InputError("--out must name a .png file (the contact sheet is a PNG)", path=out)
     sheet, rows = contact_sheet(dataset_dir, **kwargs)
     ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
     if not ok:
