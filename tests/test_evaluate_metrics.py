@@ -219,6 +219,12 @@ def test_a_model_that_answers_one_value_is_reported_as_collapsed(tmp_path):
     assert "a threshold problem, not a collapse" in text and "**predictions collapsed**" not in text
     flat_b = evaluate_task("wrong_way", y, 0.3 + rng.normal(0, 1e-4, 200), bw, boot=BOOT)["prediction_spread"]
     assert flat_b["collapsed"] and flat_b["probability_std"] < 0.05 * flat_b["labels_std"]
+    # a narrow band that a tuned threshold still splits: answers that vary (and beat the baseline),
+    # not a constant predictor; it was flagged "collapsed ... can at best tie the baseline" beside "yes"
+    narrow = 0.3 + 0.002 * y + rng.normal(0, 1e-4, 200)
+    split = evaluate_task("wrong_way", y, narrow, bw, boot=BOOT, threshold=0.301)
+    assert split["beats_baseline"] and not split["prediction_spread"]["collapsed"]
+    assert split["prediction_spread"]["probability_std"] < 0.05 * split["prediction_spread"]["labels_std"]
 
 
 def test_majority_class_ties_go_to_the_smaller_class():

@@ -552,8 +552,9 @@ def prediction_spread(kind: str, true: np.ndarray, pred: np.ndarray, threshold: 
         ``COLLAPSE_SPREAD_RATIO`` of the labels'; lanes: one class for at least
         ``COLLAPSE_CLASS_SHARE`` of the views while the labels are more mixed than that; binary: the
         standard deviation of the probabilities (``probability_std``) below ``COLLAPSE_SPREAD_RATIO``
-        of the 0/1 labels' (``labels_std``), whatever the threshold; ``one_class_at_threshold`` says
-        whether the threshold gives one class to at least ``COLLAPSE_CLASS_SHARE`` of the views.
+        of the 0/1 labels' (``labels_std``) while the threshold gives one class to at least
+        ``COLLAPSE_CLASS_SHARE`` of the views (``one_class_at_threshold``; a narrow band of
+        probabilities that the threshold splits still gives answers that vary).
     """
     true = np.asarray(true, np.float64)
     pred = np.asarray(pred, np.float64)
@@ -569,11 +570,12 @@ def prediction_spread(kind: str, true: np.ndarray, pred: np.ndarray, threshold: 
            "most_common": int(most_common), "collapsed": one_class}
     if kind == "binary":
         # A rare class whose probabilities never reach the threshold gives one hard class too, yet
-        # may rank the views well (high ROC AUC): that is the threshold's fault, not a collapse. So a
-        # binary head collapsed only when its probabilities themselves barely vary.
+        # may rank the views well (high ROC AUC): that is the threshold's fault, not a collapse. And
+        # probabilities in a narrow band that a tuned threshold still splits are answers that vary.
+        # So a binary head collapsed when its probabilities barely vary AND its threshold gives one class.
         p_std, y_std = float(np.std(pred)), float(np.std(true))
         out.update(probability_std=p_std, labels_std=y_std,
-                   collapsed=bool(y_std > 0 and p_std < COLLAPSE_SPREAD_RATIO * y_std),
+                   collapsed=bool(y_std > 0 and p_std < COLLAPSE_SPREAD_RATIO * y_std and one_class),
                    one_class_at_threshold=one_class)
     return out
 
