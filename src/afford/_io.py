@@ -100,13 +100,13 @@ def check_out_dir(out: str | Path, *, option: str = "--out") -> Path:
     return out
 
 
-def check_out_file(out: str | Path, *, option: str = "--out") -> Path:
-    """``out`` as a Path, or :class:`InputError` (naming ``option``) when it is an existing folder or
-    the nearest existing path above it is a file (so the file cannot be written); cheap, so callers
-    check before any work."""
+def check_out_file(out: str | Path, *, option: str = "--out", give: str = "the file to write") -> Path:
+    """``out`` as a Path, or :class:`InputError` (naming ``option``, and ``give`` as what to name
+    instead of a folder) when it is an existing folder or the nearest existing path above it is a
+    file (so the file cannot be written); cheap, so callers check before any work."""
     out = Path(out)
     if out.is_dir():
-        raise InputError(f"{option} names a folder; give the file to write", path=out)
+        raise InputError(f"{option} names a folder; give {give}", path=out)
     if (blocker := file_above(out)) is not None:
         raise InputError(f"{option} cannot be created below {blocker}: it is a file, not a folder", path=out)
     return out

@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path, file_above
+from afford._io import atomic_path, check_out_file
 
 REQUIRED_VIEW_COLUMNS = ("view_id", "lat", "lon", "heading_deg")
 OPTIONAL_VIEW_COLUMNS = ("travel_heading_deg",)
@@ -40,11 +40,7 @@ def check_table_path(path: str | Path, *, option: str = "--out") -> Path:
     """
     path = Path(path)
     _suffix(path)
-    if path.is_dir():
-        raise InputError(f"{option} names a folder; give a .csv or .parquet file", path=path)
-    if (blocker := file_above(path)) is not None:
-        raise InputError(f"{option} cannot be created below {blocker}: it is a file, not a folder", path=path)
-    return path
+    return check_out_file(path, option=option, give="a .csv or .parquet file")
 
 
 def read_view_table(path: str | Path) -> pd.DataFrame:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from afford._errors import InputError, NetworkError
 from afford._http import HttpClient, HttpConfig, _redact
-from afford._io import file_above, write_bytes_atomic
+from afford._io import check_out_file, write_bytes_atomic
 from afford.osm.reader import overpass_to_osmdata
 
 DEFAULT_URL = "https://overpass-api.de/api/interpreter"
@@ -115,10 +115,7 @@ def fetch_overpass(
     out = Path(out)
     if not out.name.lower().endswith((".json", ".json.gz")):
         raise InputError("output must end in .json or .json.gz", path=out)
-    if out.is_dir():  # checked before the download, which can take minutes
-        raise InputError("output names a folder; give a .json or .json.gz file", path=out)
-    if (blocker := file_above(out)) is not None:
-        raise InputError(f"output cannot be created below {blocker}: it is a file, not a folder", path=out)
+    check_out_file(out, option="output", give="a .json or .json.gz file")  # before the download (minutes)
     query = overpass_query(bbox, server_timeout_s=config.server_timeout_s)
     cache_dir = cache_dir or default_cache_dir()
     cached = cache_dir / f"{hashlib.sha256((config.url + query).encode()).hexdigest()[:24]}.json.gz"

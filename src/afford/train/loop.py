@@ -259,8 +259,9 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
                 bar_task = bar.add_task(f"epoch {pos.epoch + 1}/{config.epochs}", total=n_batches, completed=pos.batch)
                 model.train()
                 batches = _epoch_batches(train_rows, pos.epoch, pos.batch, config.seed, dist, local_batch)
-                # DDP: the rows DistributedSampler repeats to even out the shards count once, not twice
-                padding = _epoch_order(train_rows, pos.epoch, config.seed, dist)[1]
+                # DDP: the rows DistributedSampler repeats to even out uneven shards count once, not twice
+                uneven = len(train_rows) % dist.world
+                padding = _epoch_order(train_rows, pos.epoch, config.seed, dist)[1] if uneven else ()
                 for b, rows, pixels in _read_batches(cache, batches, config.workers, cuda):
                     x, targets, known = _to_device(pixels, labels, rows, device, cuda)
                     if len(padding):
