@@ -934,3 +934,18 @@ def test_ddp_with_an_odd_train_split_weighs_every_row_once(tmp_path):
     ddp_rows = pd.read_csv(tmp_path / "ddp" / "metrics.csv")
     one_rows = pd.read_csv(tmp_path / "single" / "metrics.csv")
     np.testing.assert_allclose(ddp_rows["total"], one_rows["total"], rtol=1e-4)  # the train loss too: every row once
+
+
+def test_deterministic_run_restores_the_callers_torch_settings(small, tmp_path):
+    """``deterministic=True`` holds for the run only: a later run (or the user's code) is not left on slow kernels."""
+    torch.use_deterministic_algorithms(False)
+    torch.backends.cudnn.benchmark = True
+    try:
+        train(small, _cfg(epochs=1), tmp_path / "run", progress=False)
+        assert not torch.are_deterministic_algorithms_enabled()
+        assert torch.backends.cudnn.benchmark and not torch.backends.cudnn.deterministic
+        with pytest.raises(InputError):  # restored after a failed run too
+            train(small, _cfg(epochs=1, batch_size=1), tmp_path / "bad", progress=False)
+        assert not torch.are_deterministic_algorithms_enabled()
+    finally:
+        torch.backends.cudnn.benchmark = False

@@ -186,18 +186,18 @@ def _train_one(config, out, resume, dataset_dir, console, progress, on_step, dea
 
 def _train_loop(config, out, resume, dataset_dir, console, progress, on_step, deadline, dist) -> TrainResult:
     show = progress and dist.rank == 0
-    _set_determinism(config.deterministic, dist.device.type == "cuda")
-    views = read_views(dataset_dir, tasks=config.tasks)
-    fresh = dist.rank == 0 and not (out / "config.json").is_file()
-    ckpt = _prepare_run_dir(out, config, resume) if dist.rank == 0 else None
-    try:
-        return _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist, views, ckpt)
-    except BaseException:
-        if fresh and not (out / "last.pt").is_file():
-            # Failed before anything was trained (a bad image, no usable rows...): remove the config so
-            # that, once the cause is fixed, a plain rerun starts the run instead of asking for --resume.
-            (out / "config.json").unlink(missing_ok=True)
-        raise
+    with _determinism(config.deterministic, dist.device.type == "cuda"):
+        views = read_views(dataset_dir, tasks=config.tasks)
+        fresh = dist.rank == 0 and not (out / "config.json").is_file()
+        ckpt = _prepare_run_dir(out, config, resume) if dist.rank == 0 else None
+        try:
+            return _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist, views, ckpt)
+        except BaseException:
+            if fresh and not (out / "last.pt").is_file():
+                # Failed before anything was trained (a bad image, no usable rows...): remove the config so
+                # that, once the cause is fixed, a plain rerun starts the run instead of asking for --resume.
+                (out / "config.json").unlink(missing_ok=True)
+            raise
 
 
 def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist, views, ckpt) -> TrainResult:
@@ -458,12 +458,25 @@ def _local_batch(batch_size: int, world: int) -> int:
     return batch_size // world
 
 
-def _set_determinism(deterministic: bool, cuda: bool) -> None:
-    if deterministic and not torch.are_deterministic_algorithms_enabled():
+@contextmanager
+def _determinism(deterministic: bool, cuda: bool) -> Iterator[None]:
+    """Set torch's determinism switches for one run and restore the caller's afterwards.
+
+    A ``deterministic`` run in a notebook or a study loop must not leave the next, non-deterministic
+    run (or the user's own code) on the slower deterministic kernels.
+    """
+    before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+              torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark)  # fmt: skip
+    if deterministic and not before[0]:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # required by deterministic cuBLAS
         torch.use_deterministic_algorithms(True, warn_only=True)  # (imports torch._inductor: ~5 s once)
     torch.backends.cudnn.deterministic = deterministic
     torch.backends.cudnn.benchmark = cuda and not deterministic
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+        torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = before[2], before[3]
 
 
 # ----------------------------------------------------------------------------- data
