@@ -67,8 +67,10 @@ class FakeRun:
         self.path = Path("fake-run")
 
     def predict(self, images):
+        """The next ``len(images)`` values: the study may predict the frames a chunk at a time, in order."""
         assert images.dtype == np.uint8 and images.shape[1] == 3
-        return {"heading_angle": self.values[: len(images)]}
+        self.seen = getattr(self, "seen", 0) + len(images)
+        return {"heading_angle": self.values[self.seen - len(images) : self.seen]}
 
 
 def test_real_kitti_drive_reads_and_its_gyro_agrees_with_its_yaw(shared_data):
@@ -207,3 +209,16 @@ def test_an_out_below_a_file_is_refused_before_any_work(tmp_path):
         with pytest.raises(InputError, match="--out"):
             check_out_dir(out)
     assert check_out_dir(tmp_path / "new" / "study") == tmp_path / "new" / "study"
+
+
+def test_a_long_drive_is_predicted_in_chunks_in_frame_order(tmp_path):
+    """More frames than one chunk: every frame gets its own prediction, in order (memory stays flat)."""
+    from afford.evaluate import kitti
+
+    n = 2 * kitti._CHUNK_FRAMES + 5
+    drive = read_kitti_drive(make_drive(tmp_path, n=n, size=(64, 24)))
+    values = wrap_deg(np.arange(n) * 0.7, decimals=None)
+    frames, summary = kitti_heading_study(FakeRun(values), drive, config=KittiHeadingConfig(view_size_px=32))
+    assert summary["n_frames"] == n and len(frames) == n
+    np.testing.assert_allclose(frames["pred_heading_angle_deg"], values)
+    assert frames["coverage"].notna().all()

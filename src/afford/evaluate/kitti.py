@@ -279,6 +279,9 @@ def _tracking(pred_change: np.ndarray, car_change: np.ndarray) -> dict[str, floa
     }
 
 
+_CHUNK_FRAMES = 64  # frames decoded and predicted at once (memory stays flat on a long drive)
+
+
 def kitti_heading_study(run: Any, drive: KittiDrive, *, config: KittiHeadingConfig | None = None) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Predict the heading angle on every frame of ``drive`` and compare its changes with the car's.
 
@@ -312,17 +315,26 @@ def kitti_heading_study(run: Any, drive: KittiDrive, *, config: KittiHeadingConf
         raise InputError(f"{len(drive.image_paths)} frame(s): the study compares changes between frames, it needs >= 2",
                          path=drive.path)
     import cv2
+    from rich.progress import Progress
 
-    views, coverage = [], []
-    for p in drive.image_paths:
-        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError("cannot decode image", path=p)
-        view, cov = kitti_to_view(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), drive.intrinsics,
-                                  size_px=config.view_size_px, hfov_deg=config.hfov_deg)
-        views.append(view.transpose(2, 0, 1))
-        coverage.append(cov)
-    pred = np.asarray(run.predict(np.stack(views))["heading_angle"], dtype=np.float64)
+    coverage: list[float] = []
+    preds: list[np.ndarray] = []
+    paths = list(drive.image_paths)
+    with Progress(transient=True) as bar:  # a raw drive has up to ~5,000 frames: decode and predict a chunk at a time
+        job = bar.add_task(f"predicting {len(paths)} frames", total=len(paths))
+        for start in range(0, len(paths), _CHUNK_FRAMES):
+            views = []
+            for p in paths[start : start + _CHUNK_FRAMES]:
+                bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                if bgr is None:
+                    raise InputError("cannot decode image", path=p)
+                view, cov = kitti_to_view(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), drive.intrinsics,
+                                          size_px=config.view_size_px, hfov_deg=config.hfov_deg)
+                views.append(view.transpose(2, 0, 1))
+                coverage.append(cov)
+            preds.append(np.asarray(run.predict(np.stack(views))["heading_angle"], dtype=np.float64))
+            bar.advance(job, len(views))
+    pred = np.concatenate(preds)
     t = drive.frame_time_s
     pred_change = wrap_deg(pred - pred[0], decimals=None)
     car_change = drive.bearing_change_deg(t)
