@@ -563,6 +563,11 @@ def test_cli_train_end_to_end_and_errors(small, tmp_path, capsys):
     assert err.startswith("afford: error:") and "dataset folder does not exist" in err and "\n" not in err
     assert main(["train", str(small), "--out", str(tmp_path / "y"), "--model", "nope"]) == 2
     assert "unknown model 'nope'" in capsys.readouterr().err
+    # --resume on a folder with no run yet starts one, and says so (a mistyped --out is visible)
+    assert main(["train", str(small), "--out", str(tmp_path / "z"), "--epochs", "1", "--batch-size", "16",
+                 "--input-size", "32", "--tasks", "heading_angle", "--quiet", "--resume"]) == 0  # fmt: skip
+    assert "holds no run yet; starting a fresh one" in " ".join(capsys.readouterr().err.split())  # rich wraps
+    assert (tmp_path / "z" / "best.pt").is_file()
 
 
 def test_cli_models_lists_every_model(capsys):

@@ -53,6 +53,8 @@ def register(app: typer.Typer) -> None:
             compile=compile, precision=precision, max_minutes=max_minutes, workers=workers, checkpoint_minutes=checkpoint_minutes,
             init_from=str(init_from) if init_from is not None else "",
         )  # fmt: skip
+        if resume and not (out / "config.json").is_file():  # a kill before the run began, or a mistyped --out
+            console.print(f"--resume: {out} holds no run yet; starting a fresh one")
         result = train(dataset, config, out, resume=resume, console=console, progress=not quiet)
         state = "stopped by the time limit" if result.stopped_early else "finished"
         console.print(f"{state}: {result.epochs_done} epochs, {result.step} steps, best val loss {result.best_val:.4f} -> {out}")
