@@ -24,3 +24,18 @@ def test_atomic_open_writes_text_and_binary(tmp_path):
     with atomic_open(tmp_path / "b.bin", "xb") as f:
         f.write(b"\x00\x01")
     assert (tmp_path / "a.txt").read_text() == "ok\n" and (tmp_path / "b.bin").read_bytes() == b"\x00\x01"
+
+
+@pytest.mark.parametrize("durable", [True, False])
+def test_a_durable_write_syncs_the_file_and_then_its_folder(tmp_path, monkeypatch, durable):
+    """A rename survives an OS crash only once the folder's entry is synced too (after the file's data)."""
+    import os
+    import stat
+
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: synced.append(stat.S_ISDIR(os.fstat(fd).st_mode)) or real_fsync(fd))
+    with atomic_open(tmp_path / "a.json", "w", durable=durable) as f:
+        f.write("{}\n")
+    assert synced == ([False, True] if durable else [])
+    assert (tmp_path / "a.json").read_text() == "{}\n"

@@ -55,8 +55,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 def atomic_open(path: str | Path, mode: str = "w", *, durable: bool = True, **kwargs: Any) -> Iterator[IO[Any]]:
     """Open a temporary file for writing and rename it onto ``path`` when closed cleanly.
 
-    ``durable`` also fsyncs before the rename (survives an OS crash, not just a
-    killed process); thousands of small files (dataset images) skip it.
+    ``durable`` also fsyncs the file before the rename and its folder after it (survives an OS
+    crash, not just a killed process); thousands of small files (dataset images) skip it.
     """
     if "a" in mode or not any(m in mode for m in "wx"):
         # the temporary file starts empty: "a" would replace the file with the appended part alone
@@ -66,6 +66,21 @@ def atomic_open(path: str | Path, mode: str = "w", *, durable: bool = True, **kw
         if durable:
             f.flush()
             os.fsync(f.fileno())
+    if durable:
+        _fsync_folder(Path(path).parent)  # the rename itself is durable only once the folder's entry is on disk
+
+
+def _fsync_folder(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return  # a platform without folder handles (Windows): the rename is as durable as it gets there
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some filesystems refuse fsync on a folder; the file's own data is already synced
+    finally:
+        os.close(fd)
 
 
 def write_bytes_atomic(path: str | Path, data: bytes, *, durable: bool = True) -> None:
