@@ -53,9 +53,9 @@ def gps_noise(
     """Label accuracy against GPS noise: agreement of labels at noisy poses with labels at the true pose, per affordance.
 
     Position sigma is per axis (east and north); the heading sigma scales with it (--heading-per-m,
-    default 1 deg per 1.5 m). Binary and lane labels: share of views whose noisy label equals the
-    true-pose label (unknown counts as different). Heading angle: mean |difference|, degrees.
-    Distance to intersection: mean |difference|, metres, where both are known.
+    default 1 deg per 1.5 m). Binary and lane labels: share of the views with a known true-pose label
+    whose noisy label equals it (a noisy unknown counts as different). Heading angle: mean |difference|,
+    degrees; distance to intersection: mean |difference|, metres; both where both are known.
     """
     from rich.console import Console
     from rich.table import Table
