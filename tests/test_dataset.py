@@ -489,6 +489,35 @@ def test_a_kill_while_a_finished_build_cleans_up_leaves_no_build_folder(world, t
     assert not (tmp_path / "b" / ".build").exists()
 
 
+def test_a_build_killed_as_it_starts_or_finishes_resumes_without_leftovers(world, tmp_path):
+    # A kill after images/ and .build/ were made, before (or while) dataset.json was written, left a folder
+    # every rerun refused as "not an afford dataset"; one while views.parquet, skipped.csv or dataset.json
+    # was written left its .<name>.*.tmp in the dataset for good.
+    net, folder, _ = world
+    cfg = BuildConfig(chunk_panos=3, yaw_offsets_deg=(0.0,))
+    build_dataset(LocalFolderSource(folder), net, tmp_path / "a", cfg)
+    start = tmp_path / "start"
+    (start / "images").mkdir(parents=True)
+    (start / ".build").mkdir()
+    (start / ".dataset.json.k1ll3d.tmp").write_text('{"afford_ver')
+    build_dataset(LocalFolderSource(folder), net, start, cfg)
+    assert _digest(start) == _digest(tmp_path / "a")
+    end = tmp_path / "end"
+    build_dataset(LocalFolderSource(folder), net, end, cfg)
+    meta = json.loads((end / "dataset.json").read_text())
+    (end / "dataset.json").write_text(json.dumps({**meta, "state": "building"}))  # killed before it said complete
+    for name in ("views.parquet", "skipped.csv", "dataset.json"):
+        (end / f".{name}.x1y2z3.tmp").write_bytes(b"half written")
+    build_dataset(LocalFolderSource(folder), net, end, cfg)
+    assert _digest(end) == _digest(tmp_path / "a")
+    mine = tmp_path / "mine"  # a folder of the user's is still refused, and left as it is
+    (mine / "images").mkdir(parents=True)
+    (mine / "images" / "photo.jpg").write_bytes(b"mine")
+    with pytest.raises(InputError, match="not an afford dataset"):
+        build_dataset(LocalFolderSource(folder), net, mine, cfg)
+    assert (mine / "images" / "photo.jpg").read_bytes() == b"mine"
+
+
 def test_heading_deg_stays_below_360(world, tmp_path):
     # The camera yaw was rounded to 6 decimals after the wrap to [0, 360): 359.99999995 gave 360.0.
     net, _, _ = world

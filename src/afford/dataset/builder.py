@@ -271,13 +271,36 @@ def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
                 "this folder holds a dataset built with other arguments; use a new --out folder or delete it",
                 path=out,
             )
-        return "complete" if old.get("state") == "complete" and (out / "views.parquet").is_file() else "resume"
-    if out.exists() and any(p.name != ".build" for p in out.iterdir()):
+        if old.get("state") == "complete" and (out / "views.parquet").is_file():
+            return "complete"  # its temporary files went with the resume that completed it
+        _remove_stale_temps(out)
+        return "resume"
+    if out.exists() and not all(_left_by_a_start(p) for p in out.iterdir()):
         raise InputError("output folder exists and is not an afford dataset; choose an empty or new folder", path=out)
+    _remove_stale_temps(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / ".build").mkdir(exist_ok=True)
     write_json_atomic(info, {**meta, "state": "building"})
     return "new"
+
+
+_OWN_FILES = ("dataset.json", "views.parquet", "skipped.csv")  # what a build writes at the top of its folder
+
+
+def _left_by_a_start(path: Path) -> bool:
+    """Whether ``path`` (in a folder without dataset.json) is what a build killed as it started leaves:
+    ``.build``, an empty ``images`` (both made before dataset.json), or dataset.json's temporary file."""
+    if path.name == ".build" or (path.name == "images" and path.is_dir() and not any(path.iterdir())):
+        return True
+    return path.is_file() and path.name.startswith(".dataset.json.") and path.name.endswith(".tmp")
+
+
+def _remove_stale_temps(out: Path) -> None:
+    """Temporary files of the folder's own writes a kill cut short (atomic_path names them ``.<name>.*.tmp``);
+    those under images/ and .build/ go with the stray images and the build folder."""
+    for name in _OWN_FILES:
+        for tmp in out.glob(f".{name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
 
 
 def _jsonable(obj: Any) -> Any:
