@@ -153,8 +153,8 @@ def read_human(path: str | Path, *, tasks: tuple[str, ...] = TASK_NAMES) -> pd.D
     An empty cell means the person gave no answer for that task. Example::
 
         view_id,heading_angle,intersection_ahead,num_lanes
-        p0001_0,-12,1,2
-        p0001_1,,0,
+        p0001_00,-12,1,2
+        p0001_01,,0,
 
     Returns a frame indexed by ``view_id`` with one float column per task present.
     Raises :class:`InputError` naming the file and line of a bad value, an unknown

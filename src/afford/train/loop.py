@@ -121,7 +121,8 @@ def train(
         Run folder (layout in :mod:`afford.train.run`).
     resume
         Continue the run in ``out_dir`` from ``last.pt``; its config must match except for epochs,
-        time limit, workers, device, compile and checkpoint cadence.
+        time limit, workers, device, compile, checkpoint cadence, ``init_from`` and the afford version
+        (``RESUMABLE_FIELDS``); a re-split dataset differs in ``dataset_hash``.
     console, progress
         Where to print, and whether to draw progress bars.
     on_step
