@@ -161,3 +161,12 @@ def test_a_folder_where_a_file_belongs_says_so(osm_file, views_csv, tmp_path, ca
     views.mkdir()  # a Parquet dataset folder is not a views table here
     assert main(["label", "--osm", str(osm_file), "--views", str(views), "--out", out]) == 2
     assert re.search(r"views\.parquet: is a folder, not a views table", capsys.readouterr().err)
+
+
+def test_a_rerun_after_a_kill_mid_write_leaves_no_temporary_file(osm_file, views_csv, tmp_path):
+    # SIGKILL while the labels (or their config) were written left .labels.csv.*.tmp beside them for good
+    out = tmp_path / "labels.csv"
+    for name in (".labels.csv.k1ll3d.tmp", ".labels.csv.config.json.k1ll3d.tmp"):
+        (tmp_path / name).write_text("half writ")
+    assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(out)]) == 0
+    assert not list(tmp_path.glob(".*.tmp")) and out.is_file()

@@ -552,3 +552,15 @@ def test_the_console_gives_no_verdict_where_the_report_has_no_interval(tmp_path,
     err = capsys.readouterr().err
     assert "heading_angle: mae_deg model" in err and "too few to judge" in err
     assert "does NOT beat" not in err and "beats baseline" not in err
+
+
+def test_a_rerun_after_a_kill_mid_write_leaves_no_temporary_file(tmp_path, run_dir, toy):
+    # SIGKILL while predictions.parquet, metrics.json, report.md or a figure was written left its
+    # .<name>.*.tmp in the report folder: the rerun that completed the report kept it
+    out = tmp_path / "rep"
+    (out / "figures").mkdir(parents=True)
+    for name in (".predictions.parquet.k1ll3d.tmp", ".metrics.json.k1ll3d.tmp", ".report.md.k1ll3d.tmp",
+                 "figures/.heading_angle_scatter.png.k1ll3d.tmp"):
+        (out / name).write_bytes(b"half written")
+    evaluate(run_dir, toy, out=out, config=FAST)
+    assert not list(out.rglob(".*.tmp")) and (out / "metrics.json").is_file()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from afford._io import atomic_open
+from afford._io import atomic_open, remove_stale_temps
 
 
 @pytest.mark.parametrize("mode", ["a", "ab", "at"])
@@ -39,3 +39,14 @@ def test_a_durable_write_syncs_the_file_and_then_its_folder(tmp_path, monkeypatc
         f.write("{}\n")
     assert synced == ([False, True] if durable else [])
     assert (tmp_path / "a.json").read_text() == "{}\n"
+
+
+def test_remove_stale_temps_removes_the_named_writes_temporaries_only(tmp_path):
+    # what a SIGKILL in the middle of atomic_path's write leaves (an exception removes its own)
+    for name in (".last.pt.k1ll3d.tmp", ".labels[1].csv.x1y2z3.tmp", ".notes.txt.mine.tmp", "last.pt"):
+        (tmp_path / name).write_bytes(b"x")
+    remove_stale_temps(tmp_path, ("last.pt", "labels[1].csv"))  # a glob character in a name is taken as is
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".notes.txt.mine.tmp", "last.pt"]
+    remove_stale_temps(tmp_path)  # a folder only afford writes: every one
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.pt"]
+    remove_stale_temps(tmp_path / "missing", ("x",))  # nothing there yet: nothing to do

@@ -954,3 +954,16 @@ def test_deterministic_run_restores_the_callers_torch_settings(small, tmp_path):
         assert not torch.are_deterministic_algorithms_enabled()
     finally:
         torch.backends.cudnn.benchmark = False
+
+
+def test_resume_after_a_kill_mid_checkpoint_leaves_no_temporary_file(full_run, small, tmp_path):
+    # SIGKILL inside torch.save (last.pt, best.pt) or a metrics.csv write left .last.pt.*.tmp for good: a
+    # checkpoint-sized orphan per kill (the paper model's, with its optimizer state, is 1.7 GB)
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(full_run[0], out)
+    for name in (".last.pt.k1ll3d.tmp", ".best.pt.k1ll3d.tmp", ".metrics.csv.k1ll3d.tmp", ".config.json.k1ll3d.tmp"):
+        (out / name).write_bytes(b"half a checkpoint")
+    train(small, _cfg(), out, resume=True, progress=False)  # nothing left to train
+    assert not list(out.glob(".*.tmp")) and _same(_weights(out / "last.pt"), _weights(full_run[0] / "last.pt"))

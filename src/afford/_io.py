@@ -7,10 +7,11 @@ half-written file under its final name.
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -49,6 +50,19 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+def remove_stale_temps(folder: str | Path, names: Iterable[str] | None = None) -> None:
+    """Delete the temporary files :func:`atomic_path` leaves in ``folder`` (``.<name>.*.tmp``) when a kill
+    (SIGKILL, power loss) cuts a write short (an exception removes its own): those of ``names``, or every
+    one when ``None`` (a folder only afford writes). A command calls it before it writes those files again,
+    so that a rerun after a kill leaves no orphan (a checkpoint's is as large as the checkpoint)."""
+    folder = Path(folder)
+    patterns = [".*.tmp"] if names is None else [glob.escape(f".{name}.") + "*.tmp" for name in names]
+    for pattern in patterns:
+        for tmp in folder.glob(pattern):
+            if tmp.is_file():
+                tmp.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -42,7 +42,7 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from afford._errors import InputError
-    from afford._io import atomic_open, check_out_dir
+    from afford._io import atomic_open, check_out_dir, remove_stale_temps
     from afford.dataset.builder import BuildConfig, build_dataset
     from afford.dataset.split import SplitConfig, split_dataset
     from afford.evaluate import EvaluateConfig, evaluate
@@ -110,6 +110,7 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     metrics = evaluate(run_dir, data, out=out / "report", config=ecfg,
                        command=demo_command(out, quick=quick, minutes=minutes, panoramas=panoramas, markings=markings))
     report = out / "report.md"
+    remove_stale_temps(out, ("report.md",))  # a kill's
     with atomic_open(report, "w", encoding="utf-8") as f:
         f.write((out / "report" / "report.md").read_text(encoding="utf-8").replace("](figures/", "](report/figures/"))
     _print_summary(metrics, console)

@@ -33,7 +33,13 @@ import pyarrow.parquet as pq
 
 from afford import __version__
 from afford._errors import InputError
-from afford._io import atomic_path, file_above, write_bytes_atomic, write_json_atomic
+from afford._io import (
+    atomic_path,
+    file_above,
+    remove_stale_temps,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 from afford.dataset.reader import read_parquet_file
 from afford.geo import grid_bearing_deg, wrap_deg
 from afford.imagery.base import Panorama, PanoramaSource, check_pano_id, is_blank_or_partial
@@ -273,11 +279,11 @@ def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
             )
         if old.get("state") == "complete" and (out / "views.parquet").is_file():
             return "complete"  # its temporary files went with the resume that completed it
-        _remove_stale_temps(out)
+        remove_stale_temps(out, _OWN_FILES)  # a kill's; stray images and .build/ go at the end
         return "resume"
     if out.exists() and not all(_left_by_a_start(p) for p in out.iterdir()):
         raise InputError("output folder exists and is not an afford dataset; choose an empty or new folder", path=out)
-    _remove_stale_temps(out)
+    remove_stale_temps(out, _OWN_FILES)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / ".build").mkdir(exist_ok=True)
     write_json_atomic(info, {**meta, "state": "building"})
@@ -293,14 +299,6 @@ def _left_by_a_start(path: Path) -> bool:
     if path.name == ".build" or (path.name == "images" and path.is_dir() and not any(path.iterdir())):
         return True
     return path.is_file() and path.name.startswith(".dataset.json.") and path.name.endswith(".tmp")
-
-
-def _remove_stale_temps(out: Path) -> None:
-    """Temporary files of the folder's own writes a kill cut short (atomic_path names them ``.<name>.*.tmp``);
-    those under images/ and .build/ go with the stray images and the build folder."""
-    for name in _OWN_FILES:
-        for tmp in out.glob(f".{name}.*.tmp"):
-            tmp.unlink(missing_ok=True)
 
 
 def _jsonable(obj: Any) -> Any:

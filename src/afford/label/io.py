@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path, check_out_file
+from afford._io import atomic_path, check_out_file, remove_stale_temps
 
 REQUIRED_VIEW_COLUMNS = ("view_id", "lat", "lon", "heading_deg")
 OPTIONAL_VIEW_COLUMNS = ("travel_heading_deg",)
@@ -158,6 +158,7 @@ def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | 
     """
     path = check_table_path(path, option="the labels file")
     suffix = _suffix(path)
+    remove_stale_temps(path.parent, (path.name, path.name + ".config.json"))  # of writes a kill cut short
     if suffix == ".csv":
         with atomic_path(path) as tmp:
             labels.to_csv(tmp, index=False, float_format="%.2f", na_rep="")

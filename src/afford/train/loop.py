@@ -48,7 +48,7 @@ from rich.console import Console
 from torch import nn
 
 from afford._errors import InputError
-from afford._io import atomic_open, check_out_dir
+from afford._io import atomic_open, check_out_dir, remove_stale_temps
 from afford.dataset.reader import ImageCache, label_arrays, read_views, views_hash
 from afford.models import AffordanceModel, model_entry
 from afford.train.augment import build_augmentation
@@ -387,6 +387,7 @@ def _prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> dict | Non
         if diffs:
             raise InputError(f"cannot resume with a different config ({'; '.join(diffs)})", path=cfg_path)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out, ("config.json", "last.pt", "best.pt", "metrics.csv"))  # a kill's: a checkpoint's is its size
     config.save(cfg_path)
     last = out / "last.pt"
     return load_checkpoint(last, config=config) if resume and last.is_file() else None
