@@ -90,7 +90,9 @@ def run_demo(out: Path, *, quick: bool = False, minutes: float | None = None, pa
     # each other, and a view sees the road tens of metres ahead: 30 m let test views look at streets
     # that train cameras stood on).
     views = pd.read_parquet(data / "views.parquet")
-    if "split" not in views.columns:
+    # split.json is written after views.parquet: a kill between them left a split column with no record
+    # of the split (metrics.json's split_config null); the same seeded split is written again, byte for byte
+    if "split" not in views.columns or not (data / "split.json").is_file():
         counts = split_dataset(data, SplitConfig(by="block", block_m=250.0, test_fraction=0.2, val_fraction=0.1,
                                                  buffer_m=60.0, seed=0))
         console.print(f"split by 250 m blocks: {counts['views']}", soft_wrap=True)
