@@ -248,6 +248,33 @@ def test_an_interrupted_cache_build_resumes(tmp_path, monkeypatch):
     assert np.array_equal(resumed.array, fresh.array)
 
 
+def test_an_interrupted_cache_build_of_an_older_dataset_version_is_removed(tmp_path, monkeypatch):
+    # A build interrupted before the dataset changed (an image rewritten) is never resumed: its .partial,
+    # as large as the whole cache, and its progress record stayed beside the new cache for good.
+    import os
+
+    ds = make_toy_dataset(tmp_path / "d", 30, seed=4, size=32)
+    monkeypatch.setattr(reader, "_CHUNK", 8)
+    real, calls = reader.decode_image, []
+
+    def dies_after_10(path, size=None):
+        calls.append(path)
+        if len(calls) > 10:
+            raise KeyboardInterrupt
+        return real(path, size)
+
+    monkeypatch.setattr(reader, "decode_image", dies_after_10)
+    with pytest.raises(KeyboardInterrupt):
+        ImageCache(ds, size=32, progress=False, workers=1)
+    assert len(list((ds / ".cache").glob("*.partial"))) == 1
+    monkeypatch.setattr(reader, "decode_image", real)
+    image = ds / pd.read_parquet(ds / "views.parquet")["image"].iloc[0]
+    os.utime(image, ns=(image.stat().st_atime_ns, image.stat().st_mtime_ns + 10**9))  # the images changed
+    cache = ImageCache(ds, size=32, progress=False, workers=1)
+    left = sorted(p.name for p in (ds / ".cache").iterdir() if not p.name.endswith(".lock"))
+    assert left == [cache.path.name]
+
+
 def test_resize_images_keeps_same_size_and_shapes():
     rng = np.random.default_rng(0)
     imgs = rng.integers(0, 256, (2, 3, 40, 40), dtype=np.uint8)

@@ -296,9 +296,12 @@ class ImageCache:
         del arr
         os.replace(partial, self.path)
         record.unlink(missing_ok=True)
-        for stale in self.path.parent.glob(f"images_{self.size}px_*.npy"):
-            if stale != self.path:
-                stale.unlink(missing_ok=True)
+        # other versions' caches of this size, and the partial builds of versions a kill left unfinished
+        # (a changed image or other ok rows never resume them: each holds the whole array's size)
+        for pattern in ("*.npy", "*.npy.partial", "*.npy.progress.json"):
+            for stale in self.path.parent.glob(f"images_{self.size}px_{pattern}"):
+                if not stale.name.startswith(self.path.name):
+                    stale.unlink(missing_ok=True)
 
 
 @contextmanager
