@@ -128,7 +128,11 @@ def folds(tmp_path_factory):
 
 def test_pooled_scores_are_each_views_own_fold_scores(folds, tmp_path):
     root, reports = folds
+    for name in (".metrics.json.k1ll3d.tmp", "figures/.x.png.k1ll3d.tmp"):  # a killed earlier pool's: removed
+        (tmp_path / "cv" / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / "cv" / name).write_bytes(b"partial")
     pooled = pool_folds(reports, out=tmp_path / "cv", config=PoolConfig(n_resamples=1000))
+    assert not list((tmp_path / "cv").rglob(".*.tmp"))
     per = [json.loads((r / "metrics.json").read_text()) for r in reports]
     assert per[0]["thresholds"] != per[1]["thresholds"]  # so the per-fold thresholds are exercised
     for task, res in pooled["tasks"].items():

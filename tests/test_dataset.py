@@ -203,8 +203,11 @@ def test_cli_build_split_show(world, tmp_path, capsys):
     assert main(["build-dataset", "--source", str(folder), "--osm", str(osm), "--out", str(out),
                  "--yaw-offsets", "0,-30,30,180"]) == 0
     assert "40 views of 10 panoramas" in capsys.readouterr().err
+    for name in (".views.parquet.k1ll3d.tmp", ".split.json.k1ll3d.tmp"):  # a kill's, mid-write: the split removes them
+        (out / name).write_bytes(b"partial")
     assert main(["split", str(out), "--by", "latitude", "--test-fraction", "0.3", "--val-fraction", "0.2",
                  "--buffer-m", "5"]) == 0
+    assert not list(out.glob(".*.tmp"))
     views = pd.read_parquet(out / "views.parquet")
     assert set(views["split"]) <= {"train", "val", "test", "buffer"}
     north = views.groupby("pano_id")["lat"].first().sort_values()

@@ -130,7 +130,10 @@ def test_study_scores_a_prediction_that_turns_with_the_car(tmp_path):
     assert flat["tracking"]["slope"] == pytest.approx(0.0, abs=1e-9) and flat["tracking"]["pearson_r"] is None
     assert flat["tracking"]["rmse_deg"] == pytest.approx(np.sqrt(np.mean(truth**2)), rel=1e-9)
     assert flat["pred_mean_abs_deg"] == pytest.approx(3.0)
+    (tmp_path / "study").mkdir()
+    (tmp_path / "study" / ".study.json.k1ll3d.tmp").write_bytes(b"partial")  # a killed earlier study's: removed
     out = write_study(frames, summary, tmp_path / "study")
+    assert not list(out.glob(".*.tmp"))
     assert json.loads((out / "study.json").read_text())["tracking"]["slope"] == pytest.approx(1.0)
     assert (out / "heading.png").stat().st_size > 0 and "Pearson r" in (out / "study.md").read_text()
     assert len((out / "frames.csv").read_text().splitlines()) == 21

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 import shapely
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path, check_out_dir, write_json_atomic
+from afford._io import atomic_path, check_out_dir, remove_stale_temps, write_json_atomic
 from afford.dataset.reader import read_parquet_file
 from afford.geo import LocalFrame
 
@@ -312,6 +312,7 @@ def _read_panoramas(root: Path, *, need_split: bool = False) -> tuple[Path, pd.D
 def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, config: dict) -> dict[str, dict]:
     views["split"] = views["pano_id"].map(sides).astype("string")
     table = pa.Table.from_pandas(views, preserve_index=False)
+    remove_stale_temps(root, (path.name, "split.json"))  # of writes a kill cut short (a views table's is its size)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
     counts = {

@@ -31,7 +31,13 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_open, atomic_path, check_out_dir, write_json_atomic
+from afford._io import (
+    atomic_open,
+    atomic_path,
+    check_out_dir,
+    remove_stale_temps,
+    write_json_atomic,
+)
 
 OXTS_COLUMNS = (
     "lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az", "af", "al",
@@ -384,6 +390,7 @@ def write_study(frames: pd.DataFrame, summary: dict[str, Any], out: str | Path) 
     """Write ``frames.csv``, ``study.json``, ``study.md`` and ``heading.png`` to ``out`` (each atomically)."""
     out = check_out_dir(out)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out, ("frames.csv", "study.json", "study.md", "heading.png"))  # of writes a kill cut short
     with atomic_open(out / "frames.csv") as f:
         frames.to_csv(f, index=False, float_format="%.4f")
     write_json_atomic(out / "study.json", summary)
