@@ -219,6 +219,8 @@ def run(console, quick: bool) -> None:
         ratio = rates[("afford-net", path)] / rates[("paper", path)]
         console.print(f"afford-net (batch {PLAN['afford-net'][plan_key][0]}) trains {ratio:.0f}x faster than paper (batch "
                       f"{PLAN['paper'][plan_key][0]}, {path}); target >= 10x: {'met' if ratio >= 10 else 'NOT met'}")  # fmt: skip
+    if not quick:
+        _paper_at_equal_batch(console, rates, cl, bf16)
     gain = rates[("afford-net", "optimized")] / rates[("afford-net", "eager")]
     # What the arithmetic reaches: a training step is ~3 forward passes (forward, grad of input, grad of
     # weights), so a gain that stalls near the CPU's fp32 peak cannot come from layout alone.
@@ -230,6 +232,22 @@ def run(console, quick: bool) -> None:
                   f"{'channels_last + bf16 autocast' if bf16 else 'channels_last only: fp32 arithmetic either way'})")  # fmt: skip
     if torch.cuda.is_available():
         _run_cuda(console, plan_key)
+
+
+# The table's paper rows train at batch 8 (a step at 32 takes ~20 s on 2 cores); this check, once per path, puts
+# paper at afford-net's batch so the 10x verdict does not rest on batch sizes that differ.
+PAPER_EQUAL_BATCH_STEPS = 1
+
+
+def _paper_at_equal_batch(console, rates: dict[tuple[str, str], float], cl: bool, bf16: bool) -> None:
+    """Train ``paper`` at afford-net's batch (the paper's 32) and print afford-net's speed-up at equal batch."""
+    batch = PLAN["afford-net"]["full"][0]
+    size = create_model("paper").input_size
+    for path, (use_cl, use_bf16) in (("eager", (False, False)), ("optimized", (cl, bf16))):
+        rate = train_rate("paper", size, batch, PAPER_EQUAL_BATCH_STEPS, channels_last=use_cl, bf16=use_bf16)
+        ratio = rates[("afford-net", path)] / rate
+        console.print(f"at equal batch {batch}: paper trains {rate:.2f} img/s ({path}, {PAPER_EQUAL_BATCH_STEPS} step after "
+                      f"1 warm-up); afford-net is {ratio:.0f}x faster; target >= 10x: {'met' if ratio >= 10 else 'NOT met'}")  # fmt: skip
 
 
 # (train batch, train steps, latency repeats) on CUDA: the paper's batch 32 for every model

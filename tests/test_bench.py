@@ -64,3 +64,26 @@ def test_epoch_bench_counts_the_images_afford_train_steps_over(tmp_path, monkeyp
     _, per_epoch = bench_epoch.afford_rate(dataset, tmp_path / "run", n_train=n_train)
     assert per_epoch == len(seen[1]) > 1
     assert counted["images"] == sum(seen[1][1:])  # the images trained between the epoch's first and last step
+
+
+def test_train_bench_compares_paper_at_afford_nets_batch(monkeypatch):
+    """The equal-batch check trains paper at afford-net's batch on both paths and divides the matching rates."""
+    import io
+
+    from rich.console import Console
+
+    bench_train = _bench("bench_train")
+    calls = []
+
+    def fake_rate(name, size, batch, steps, *, channels_last, bf16, **kw):
+        calls.append((name, size, batch, channels_last, bf16))
+        return 2.0 if not bf16 else 4.0
+
+    monkeypatch.setattr(bench_train, "train_rate", fake_rate)
+    buf = io.StringIO()
+    bench_train._paper_at_equal_batch(Console(file=buf, width=300), {("afford-net", "eager"): 200.0,
+                                                                    ("afford-net", "optimized"): 400.0}, True, True)
+    batch = bench_train.PLAN["afford-net"]["full"][0]
+    assert calls == [("paper", 227, batch, False, False), ("paper", 227, batch, True, True)]
+    text = buf.getvalue()
+    assert f"at equal batch {batch}" in text and "afford-net is 100x faster" in text and text.count("met") == 2
