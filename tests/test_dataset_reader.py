@@ -220,25 +220,30 @@ def test_views_with_null_ids_status_or_images_are_refused(tmp_path):
         read_views(ds)
 
 
-def test_an_interrupted_cache_build_resumes(tmp_path, monkeypatch):
+def _interrupted_cache_build(tmp_path, monkeypatch, after: int):
+    """A 30-view toy dataset whose 32 px cache build (chunks of 8) was Ctrl-C'd after ``after`` decodes."""
     ds = make_toy_dataset(tmp_path / "d", 30, seed=4, size=32)
     monkeypatch.setattr(reader, "_CHUNK", 8)
     real, calls = reader.decode_image, []
 
-    def dies_after_20(path, size=None):
+    def dies(path, size=None):
         calls.append(path)
-        if len(calls) > 20:
+        if len(calls) > after:
             raise KeyboardInterrupt
         return real(path, size)
 
-    monkeypatch.setattr(reader, "decode_image", dies_after_20)
+    monkeypatch.setattr(reader, "decode_image", dies)
     with pytest.raises(KeyboardInterrupt):
         ImageCache(ds, size=32, progress=False, workers=1)
+    monkeypatch.setattr(reader, "decode_image", real)
+    return ds, real
+
+
+def test_an_interrupted_cache_build_resumes(tmp_path, monkeypatch):
+    ds, real = _interrupted_cache_build(tmp_path, monkeypatch, after=20)
     assert not list((ds / ".cache").glob("*.npy"))  # nothing under the final name
     record = next((ds / ".cache").glob("*.progress.json"))
     assert json.loads(record.read_text())["done"] == 16
-    monkeypatch.setattr(reader, "decode_image", real)
-    calls.clear()
     counted = []
     monkeypatch.setattr(reader, "decode_image", lambda p, s=None: counted.append(p) or real(p, s))
     resumed = ImageCache(ds, size=32, progress=False, workers=1)
@@ -253,21 +258,8 @@ def test_an_interrupted_cache_build_of_an_older_dataset_version_is_removed(tmp_p
     # as large as the whole cache, and its progress record stayed beside the new cache for good.
     import os
 
-    ds = make_toy_dataset(tmp_path / "d", 30, seed=4, size=32)
-    monkeypatch.setattr(reader, "_CHUNK", 8)
-    real, calls = reader.decode_image, []
-
-    def dies_after_10(path, size=None):
-        calls.append(path)
-        if len(calls) > 10:
-            raise KeyboardInterrupt
-        return real(path, size)
-
-    monkeypatch.setattr(reader, "decode_image", dies_after_10)
-    with pytest.raises(KeyboardInterrupt):
-        ImageCache(ds, size=32, progress=False, workers=1)
+    ds, _ = _interrupted_cache_build(tmp_path, monkeypatch, after=10)
     assert len(list((ds / ".cache").glob("*.partial"))) == 1
-    monkeypatch.setattr(reader, "decode_image", real)
     image = ds / pd.read_parquet(ds / "views.parquet")["image"].iloc[0]
     os.utime(image, ns=(image.stat().st_atime_ns, image.stat().st_mtime_ns + 10**9))  # the images changed
     cache = ImageCache(ds, size=32, progress=False, workers=1)

@@ -56,15 +56,8 @@ def test_demo_summary_flags_a_class_share_shift():
 def test_the_demo_report_records_every_option_it_was_run_with(tmp_path, monkeypatch):
     # The report's "Reproduce with" line must give the same demo: markings, panoramas and training time
     # included (`afford demo --markings eu --out demo-eu` is not `afford demo --out demo-eu`).
-    import types
-
     import pandas as pd
 
-    import afford.dataset.builder
-    import afford.evaluate
-    import afford.osm
-    import afford.synth
-    import afford.train
     from afford.cli._demo import run_demo
 
     out = tmp_path / "demo eu"
@@ -79,22 +72,7 @@ def test_the_demo_report_records_every_option_it_was_run_with(tmp_path, monkeypa
         (out / "report.md").write_text("# report\n![x](figures/x.png)\n")
         return {"tasks": {}}
 
-    class FakeSource:
-        def __init__(self, *args, **kwargs):
-            pass
-
-        def describe(self):
-            return {}
-
-        def __len__(self):
-            return 1
-
-    monkeypatch.setattr(afford.osm.RoadNetwork, "from_file", staticmethod(lambda path: None))
-    monkeypatch.setattr(afford.synth, "SynthSource", FakeSource)
-    monkeypatch.setattr(afford.dataset.builder, "build_dataset",
-                        lambda *a, **k: types.SimpleNamespace(views=1, panoramas=1))
-    monkeypatch.setattr(afford.train, "train", lambda *a, **k: None)
-    monkeypatch.setattr(afford.evaluate, "evaluate", fake_evaluate)
+    _fake_demo_stages(monkeypatch, fake_evaluate)
     run_demo(out, quick=True, minutes=0.5, panoramas=40, markings="eu")
     assert seen["command"] == f"afford demo --quick --out '{out}' --train-minutes 0.5 --panoramas 40 --markings eu"
     assert (out / "report.md").read_text() == "# report\n![x](report/figures/x.png)\n"
@@ -104,16 +82,9 @@ def test_a_demo_killed_between_the_split_and_split_json_splits_again(tmp_path, m
     # split_dataset renames views.parquet (with its split column) before it writes split.json: a kill in
     # between left a dataset the rerun took as split, so split.json never came and metrics.json's
     # dataset.split_config was null
-    import types
-
     import pandas as pd
 
-    import afford.dataset.builder
     import afford.dataset.split
-    import afford.evaluate
-    import afford.osm
-    import afford.synth
-    import afford.train
     from afford.cli._demo import run_demo
 
     out = tmp_path / "demo"
@@ -126,6 +97,31 @@ def test_a_demo_killed_between_the_split_and_split_json_splits_again(tmp_path, m
         (out / "report.md").write_text("# report\n")
         return {"tasks": {}}
 
+    _fake_demo_stages(monkeypatch, fake_evaluate)
+
+    def fake_split(data, config):
+        splits.append(config)
+        (data / "split.json").write_text("{}")
+        return {"views": {}}
+
+    monkeypatch.setattr(afford.dataset.split, "split_dataset", fake_split)
+    run_demo(out, quick=True, minutes=0.5, panoramas=40)
+    assert len(splits) == 1 and splits[0].by == "block" and splits[0].seed == 0
+    run_demo(out, quick=True, minutes=0.5, panoramas=40)  # split.json there now: not split again
+    assert len(splits) == 1
+
+
+def _fake_demo_stages(monkeypatch, fake_evaluate) -> None:
+    """Replace the demo's map, source, build, training and evaluation with stand-ins (the split stays real
+    unless a test replaces it too), so a test checks the demo's own bookkeeping in milliseconds."""
+    import types
+
+    import afford.dataset.builder
+    import afford.evaluate
+    import afford.osm
+    import afford.synth
+    import afford.train
+
     class FakeSource:
         def __init__(self, *args, **kwargs):
             pass
@@ -140,15 +136,5 @@ def test_a_demo_killed_between_the_split_and_split_json_splits_again(tmp_path, m
     monkeypatch.setattr(afford.synth, "SynthSource", FakeSource)
     monkeypatch.setattr(afford.dataset.builder, "build_dataset",
                         lambda *a, **k: types.SimpleNamespace(views=1, panoramas=1))
-    def fake_split(data, config):
-        splits.append(config)
-        (data / "split.json").write_text("{}")
-        return {"views": {}}
-
-    monkeypatch.setattr(afford.dataset.split, "split_dataset", fake_split)
     monkeypatch.setattr(afford.train, "train", lambda *a, **k: None)
     monkeypatch.setattr(afford.evaluate, "evaluate", fake_evaluate)
-    run_demo(out, quick=True, minutes=0.5, panoramas=40)
-    assert len(splits) == 1 and splits[0].by == "block" and splits[0].seed == 0
-    run_demo(out, quick=True, minutes=0.5, panoramas=40)  # split.json there now: not split again
-    assert len(splits) == 1
