@@ -45,7 +45,7 @@ import torch
 from rich.table import Table
 
 from afford.label.affordances import TASK_NAMES
-from afford.models import create_model, forward_gflops, list_models
+from afford.models import create_model, forward_gflops, list_models, model_entry
 from afford.train.loop import _cpu_fast_path  # the exact settings afford train uses on this CPU
 
 # (train batch, train steps, latency repeats) per model, full / quick
@@ -242,7 +242,7 @@ PAPER_EQUAL_BATCH_STEPS = 1
 def _paper_at_equal_batch(console, rates: dict[tuple[str, str], float], cl: bool, bf16: bool) -> None:
     """Train ``paper`` at afford-net's batch (the paper's 32) and print afford-net's speed-up at equal batch."""
     batch = PLAN["afford-net"]["full"][0]
-    size = create_model("paper").input_size
+    size = model_entry("paper").input_size  # (not a 214 M-parameter model built for one number)
     for path, (use_cl, use_bf16) in (("eager", (False, False)), ("optimized", (cl, bf16))):
         rate = train_rate("paper", size, batch, PAPER_EQUAL_BATCH_STEPS, channels_last=use_cl, bf16=use_bf16)
         ratio = rates[("afford-net", path)] / rate

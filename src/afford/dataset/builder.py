@@ -279,11 +279,11 @@ def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
             )
         if old.get("state") == "complete" and (out / "views.parquet").is_file():
             return "complete"  # its temporary files went with the resume that completed it
-        remove_stale_temps(out, _OWN_FILES)  # a kill's; stray images and .build/ go at the end
+    remove_stale_temps(out, _OWN_FILES)  # a kill's (afford's own names only); stray images and .build/ go at the end
+    if info.is_file():
         return "resume"
     if out.exists() and not all(_left_by_a_start(p) for p in out.iterdir()):
         raise InputError("output folder exists and is not an afford dataset; choose an empty or new folder", path=out)
-    remove_stale_temps(out, _OWN_FILES)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / ".build").mkdir(exist_ok=True)
     write_json_atomic(info, {**meta, "state": "building"})
@@ -294,11 +294,9 @@ _OWN_FILES = ("dataset.json", "views.parquet", "skipped.csv")  # what a build wr
 
 
 def _left_by_a_start(path: Path) -> bool:
-    """Whether ``path`` (in a folder without dataset.json) is what a build killed as it started leaves:
-    ``.build``, an empty ``images`` (both made before dataset.json), or dataset.json's temporary file."""
-    if path.name == ".build" or (path.name == "images" and path.is_dir() and not any(path.iterdir())):
-        return True
-    return path.is_file() and path.name.startswith(".dataset.json.") and path.name.endswith(".tmp")
+    """Whether ``path`` (in a folder without dataset.json, its temporary files removed) is what a build
+    killed as it started leaves: ``.build`` or an empty ``images`` (both made before dataset.json)."""
+    return path.name == ".build" or (path.name == "images" and path.is_dir() and not any(path.iterdir()))
 
 
 def _jsonable(obj: Any) -> Any:

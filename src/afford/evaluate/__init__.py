@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_open, atomic_path, remove_stale_temps, write_json_atomic
+from afford._io import atomic_open, atomic_path, write_json_atomic
 from afford.evaluate.crossval import pool_folds
 from afford.evaluate.metrics import (
     ACCURACY_METRIC,
@@ -47,7 +47,7 @@ from afford.evaluate.metrics import (
     task_seed,
 )
 from afford.evaluate.metrics import _scorer as scorer_for
-from afford.evaluate.report import compare_runs, render_report
+from afford.evaluate.report import compare_runs, remove_stale_report_temps, render_report
 from afford.geo import wrap_deg
 from afford.label.affordances import BY_NAME, NUM_LANES_CLASSES, TASK_NAMES
 
@@ -591,8 +591,7 @@ def evaluate(
            "split": config.split,
            "chunk_views": _CHUNK_VIEWS, "which": config.which}
     out.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(out, ("predictions.parquet", "metrics.json", "report.md"))  # of writes a kill cut short
-    remove_stale_temps(out / "figures")
+    remove_stale_report_temps(out)
     preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)
     thresholds = {t: 0.5 if config.threshold == "val" else float(config.threshold) for t in tasks}
     if config.threshold == "val":

@@ -25,20 +25,21 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import (
-    atomic_open,
-    atomic_path,
-    check_out_dir,
-    remove_stale_temps,
-    write_json_atomic,
-)
+from afford._io import atomic_open, atomic_path, check_out_dir, write_json_atomic
 from afford.evaluate.metrics import (
     PRIMARY_METRIC,
     Baseline,
     BootstrapConfig,
     evaluate_task,
 )
-from afford.evaluate.report import _load_metrics, _task_section, fmt_ci, fmt_value, summary_table
+from afford.evaluate.report import (
+    _load_metrics,
+    _task_section,
+    fmt_ci,
+    fmt_value,
+    remove_stale_report_temps,
+    summary_table,
+)
 from afford.label.affordances import BY_NAME, TASK_NAMES
 
 __all__ = ["PoolConfig", "PooledBaseline", "pool_folds"]
@@ -312,8 +313,7 @@ def pool_folds(reports: list[str | Path], *, out: str | Path, config: PoolConfig
     for stale in fig_dir.glob("*.png"):
         if stale not in written:
             stale.unlink()
-    remove_stale_temps(out, ("predictions.parquet", "metrics.json", "report.md"))  # of writes a kill cut short
-    remove_stale_temps(fig_dir)
+    remove_stale_report_temps(out)
     with atomic_path(out / "predictions.parquet") as tmp:
         table.drop(columns="_fold").to_parquet(tmp, index=False)
     write_json_atomic(out / "metrics.json", pooled)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from afford._errors import DataNotFoundError, InputError
+from afford._io import remove_stale_temps
 from afford.evaluate.metrics import METRICS, PRIMARY_METRIC, predictions_collapsed
 from afford.evaluate.overlap import overlap_warnings
 from afford.label.affordances import BY_NAME, TASK_NAMES
@@ -25,6 +26,16 @@ PAPER_REFERENCE: tuple[dict[str, Any], ...] = (
     },
     {"source": "Seff & Xiao 2016, on SF", "distance_to_intersection": 4.3, "heading_angle": 9.2, "num_lanes": 0.9},
 )
+
+
+#: What evaluate and pool-folds write at the top of a report folder (figures go in ``figures/``).
+REPORT_FILES = ("predictions.parquet", "metrics.json", "report.md")
+
+
+def remove_stale_report_temps(out: Path) -> None:
+    """The temporary files a kill mid-write left in a report folder: its REPORT_FILES' and all in figures/."""
+    remove_stale_temps(out, REPORT_FILES)
+    remove_stale_temps(out / "figures")
 
 
 CLASS_SHIFT_NOTE = 0.15  # train vs evaluated class shares this far apart get a note in the report

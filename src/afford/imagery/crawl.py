@@ -61,7 +61,7 @@ import cv2
 import numpy as np
 
 from afford._errors import AffordError, HTTPStatusError, InputError, NetworkError
-from afford._io import atomic_open, write_bytes_atomic, write_json_atomic
+from afford._io import atomic_open, remove_stale_temps, write_bytes_atomic, write_json_atomic
 from afford.imagery.base import (
     PanoLink,
     Panorama,
@@ -541,11 +541,9 @@ def image_relpath(pano: Panorama) -> str:
 
 
 def _remove_stale_temps(out_dir: Path) -> None:
-    """Temporary files of writes a kill interrupted (atomic_path names them ``.<name>.*.tmp``)."""
+    """Temporary files of writes a kill interrupted, in every folder a crawl writes."""
     for folder in (out_dir / PANO_DIR, out_dir / PERSPECTIVE_DIR, out_dir):
-        if folder.is_dir():
-            for tmp in folder.glob(".*.tmp"):
-                tmp.unlink(missing_ok=True)
+        remove_stale_temps(folder)
 
 
 # --------------------------------------------------------------------- the crawl
