@@ -63,6 +63,61 @@ def test_every_format_reads_the_same(tee_files, fmt):
         np.testing.assert_allclose(data.roads.lon[a], ref.roads.lon[b], atol=1e-7)
 
 
+@pytest.mark.parametrize("fmt", ["osm", "osm.pbf", "json"])
+def test_reading_only_the_wanted_ways(tee_files, fmt):
+    every = read_osm(tee_files[fmt])
+    drivable = read_osm(tee_files[fmt], highways={"tertiary", "residential"})
+    assert sorted(drivable.roads.ids.tolist()) == [10, 11, 12]  # the footway never reached Python
+    assert drivable.buildings.ids.tolist() == [14]
+    keep = np.isin(every.roads.ids, [10, 11, 12])
+    for name in ("ids", "offsets", "node_ids", "lat", "lon"):
+        assert np.array_equal(getattr(drivable.roads, name), getattr(every.roads.subset(keep), name)), name
+    assert drivable.roads.tags == every.roads.subset(keep).tags
+    bare = read_osm(tee_files[fmt], highways={"tertiary"}, buildings=False)
+    assert sorted(bare.roads.ids.tolist()) == [10, 12] and len(bare.buildings) == 0
+
+
+@pytest.mark.parametrize("fmt", ["osm", "osm.pbf", "json"])
+def test_reading_only_the_ways_with_a_node_in_a_box(tee_files, fmt):
+    from afford.geo import bbox_around
+    from osm_fixtures import latlon
+
+    box = bbox_around(*zip(latlon(-100, 0), strict=True), 10.0)  # around node "w" only
+    data = read_osm(tee_files[fmt], bbox=box)
+    assert data.roads.ids.tolist() == [10] and len(data.roads.node_ids) == 3  # w-j-mid, whole, not cut
+    assert len(data.buildings) == 0
+    every = read_osm(tee_files[fmt])
+    assert every.roads.touching(box).tolist() == [i == 10 for i in every.roads.ids.tolist()]
+    net = RoadNetwork.from_file(tee_files[fmt], bbox=bbox_around(*zip(latlon(0, 0), strict=True), 10.0))
+    assert sorted(set(net.way_id.tolist())) == [10, 11]  # the ways through the junction node "j"
+    with pytest.raises(InputError, match=r"bbox .* is not \(lat_min, lon_min, lat_max, lon_max\)"):
+        read_osm(tee_files[fmt], bbox=(61.0, 5.0, 60.0, 6.0))
+    with pytest.raises(InputError, match="no drivable roads"):
+        RoadNetwork.from_file(tee_files[fmt], bbox=(10.0, 10.0, 10.1, 10.1))
+
+
+def test_bbox_around_holds_every_point_within_the_margin():
+    from afford.geo import bbox_around, destination
+
+    lat, lon = np.array([59.5, 60.2, 71.0]), np.array([5.0, 5.3, 25.0])
+    lat0, lon0, lat1, lon1 = bbox_around(lat, lon, 2000.0)
+    for bearing in range(0, 360, 15):
+        la, lo = destination(lat, lon, np.full(3, float(bearing)), np.full(3, 1999.0))
+        assert ((la >= lat0) & (la <= lat1) & (lo >= lon0) & (lo <= lon1)).all(), bearing
+    assert lat1 - 71.0 < 2100 / 110_574 and 5.0 - lon0 < 2100 / (111_320 * np.cos(np.radians(71.02)))
+
+
+def test_network_from_file_without_buildings_is_the_same_network(tee_files):
+    full = RoadNetwork.from_osm(read_osm(tee_files["osm.pbf"]))  # every way read, drivable ones kept after
+    lean = RoadNetwork.from_file(tee_files["osm.pbf"], buildings=False)
+    assert lean.frame == full.frame and lean.way_tags == full.way_tags
+    for name in ("way_id", "node_osm_id", "node_xy", "edge_u", "edge_v", "edge_length_m", "seg_xy0", "seg_xy1",
+                 "dir_walk_m", "dir_walk_node", "dir_legal"):
+        assert np.array_equal(getattr(lean, name), getattr(full, name)), name
+    assert len(full.buildings) == 1 and len(lean.buildings) == 0
+    assert len(RoadNetwork.from_file(tee_files["osm.pbf"]).buildings) == 1  # the renderer's default keeps them
+
+
 def test_graph_junctions_splits_and_walks(tee_files):
     net = RoadNetwork.from_file(tee_files["osm"])
     assert net.summary()["junctions"] == 1  # the footway does not count, nor the split at "mid"
@@ -257,6 +312,8 @@ def test_negative_ids_of_unsaved_josm_objects_are_read(tmp_path):
     assert data.roads.lat.tolist() == pytest.approx([60.0, 60.001, 60.002])
     net = RoadNetwork.from_file(path)
     assert net.edge_length_m.sum() == pytest.approx(222.6, abs=0.5)
+    lean = RoadNetwork.from_file(path, buildings=False)  # libosmium's TagFilter, then the second pass
+    assert lean.node_osm_id.tolist() == net.node_osm_id.tolist() and lean.edge_length_m.sum() == net.edge_length_m.sum()
 
 
 def test_malformed_overpass_node_is_a_clear_error(tmp_path):

@@ -44,7 +44,7 @@ def info(osm: Path = typer.Argument(..., help="Map file (.osm, .osm.pbf, Overpas
 
     from afford.osm import RoadNetwork
 
-    net = RoadNetwork.from_file(osm)
+    net = RoadNetwork.from_file(osm, buildings=False)
     Console().print(f"[bold]{osm}[/bold]", soft_wrap=True)
     table = Table()
     table.add_column("quantity")

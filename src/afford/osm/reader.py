@@ -15,6 +15,7 @@ from __future__ import annotations
 import gzip
 import json
 import zlib
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,6 +50,14 @@ class OsmWays:
     def nodes_of(self, i: int) -> slice:
         """Slice of the flat node arrays belonging to way ``i``."""
         return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
+
+    def touching(self, bbox: tuple[float, float, float, float]) -> np.ndarray:
+        """Boolean mask of the ways with a node inside ``(lat_min, lon_min, lat_max, lon_max)``."""
+        lat0, lon0, lat1, lon1 = bbox
+        inside = (self.lat >= lat0) & (self.lat <= lat1) & (self.lon >= lon0) & (self.lon <= lon1)
+        if len(self) == 0:
+            return np.zeros(0, dtype=bool)
+        return np.logical_or.reduceat(inside, self.offsets[:-1])  # every way has >= 2 nodes
 
     def subset(self, keep: np.ndarray) -> OsmWays:
         """The ways where boolean mask ``keep`` is true, in the same order."""
@@ -116,10 +125,10 @@ class _WayCollector:
         self.ids.append(way_id)
         self.tags.append(tags)
         self.lengths.append(len(kept))
-        for nid, lat, lon in kept:
-            self.node_ids.append(nid)
-            self.lat.append(lat)
-            self.lon.append(lon)
+        ids, lat, lon = zip(*kept, strict=True)
+        self.node_ids.extend(ids)
+        self.lat.extend(lat)
+        self.lon.extend(lon)
 
     def freeze(self) -> OsmWays:
         return OsmWays(
@@ -132,21 +141,47 @@ class _WayCollector:
         )
 
 
-def _kind(tags: dict[str, str], closed: bool) -> str | None:
-    if "highway" in tags:
-        return "road"
-    if "building" in tags and tags["building"] != "no" and closed:
-        return "building"
-    return None
+@dataclass(frozen=True)
+class _Wanted:
+    """Which ways a read keeps: roads of these ``highway`` values (``None``: every value), buildings or not."""
+
+    highways: frozenset[str] | None = None
+    buildings: bool = True
+    bbox: tuple[float, float, float, float] | None = None  # lat_min, lon_min, lat_max, lon_max
+
+    def touches_bbox(self, nodes: list[tuple[int, float, float] | None]) -> bool:
+        """True without a box, or when a node with a position lies inside it (the whole way is kept then)."""
+        if self.bbox is None:
+            return True
+        lat0, lon0, lat1, lon1 = self.bbox
+        return any(n is not None and lat0 <= n[1] <= lat1 and lon0 <= n[2] <= lon1 for n in nodes)
+
+    def kind(self, tags: dict[str, str], closed: bool) -> str | None:
+        if "highway" in tags:
+            return "road" if self.highways is None or tags["highway"] in self.highways else None
+        if self.buildings and "building" in tags and tags["building"] != "no" and closed:
+            return "building"
+        return None
 
 
-def read_osm(path: str | Path) -> OsmData:
+def read_osm(path: str | Path, *, highways: Collection[str] | None = None, buildings: bool = True,
+             bbox: tuple[float, float, float, float] | None = None) -> OsmData:
     """Read roads and buildings from an OSM file.
 
     Parameters
     ----------
     path
         ``.osm``, ``.osm.bz2``, ``.osm.gz``, ``.osm.pbf`` or Overpass ``.json`` / ``.json.gz``.
+    highways
+        Keep only roads with one of these ``highway`` values (``None``: every highway way). For a
+        ``.pbf`` or ``.osm`` file the other ways are dropped inside libosmium, before their tags and
+        nodes reach Python: reading a country's drivable roads skips its footways, paths and tracks.
+    buildings
+        Read building footprints (only the renderer draws them; labelling does not need them).
+    bbox
+        ``(lat_min, lon_min, lat_max, lon_max)``: keep only the ways with a node inside (each whole,
+        never cut at the edge). Reading a city's roads from a country extract keeps the city's in
+        memory only (libosmium still indexes every node's position while it reads).
 
     Raises
     ------
@@ -162,16 +197,22 @@ def read_osm(path: str | Path) -> OsmData:
     if not path.is_file():
         raise DataNotFoundError("no such OSM file", path=path)
     name = path.name.lower()
+    if bbox is not None:
+        lat0, lon0, lat1, lon1 = (float(v) for v in bbox)
+        if not (-90 <= lat0 <= lat1 <= 90 and -180 <= lon0 <= lon1 <= 180):
+            raise InputError(f"bbox {bbox!r} is not (lat_min, lon_min, lat_max, lon_max) in range")
+        bbox = (lat0, lon0, lat1, lon1)
+    wanted = _Wanted(None if highways is None else frozenset(highways), buildings, bbox)
     if name.endswith(JSON_SUFFIXES):
-        return _read_overpass_json(path)
+        return _read_overpass_json(path, wanted)
     if name.endswith(OSMIUM_SUFFIXES):
-        return _read_with_osmium(path)
+        return _read_with_osmium(path, wanted)
     raise InputError(
         "unknown OSM format; use .osm, .osm.bz2, .osm.gz, .osm.pbf or Overpass .json/.json.gz", path=path
     )
 
 
-def _read_with_osmium(path: Path) -> OsmData:
+def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
     import osmium
 
     if path.stat().st_size == 0:
@@ -180,30 +221,42 @@ def _read_with_osmium(path: Path) -> OsmData:
     # libosmium's node location index holds positive ids only; files edited in JOSM (and many
     # hand-made test maps) give unsaved objects negative ids: those ways wait for a second pass.
     waiting: list[tuple[str, int, dict[str, str], list[int]]] = []
+    # Tags cross into Python slowly (about 20 us a way): unwanted ways are dropped before that, by
+    # libosmium where a filter can say it (TagFilter takes key=value pairs only, so not "building=*").
+    if wanted.highways is not None and not wanted.buildings:
+        keep = osmium.filter.TagFilter(*[("highway", h) for h in sorted(wanted.highways)])
+    else:
+        keep = osmium.filter.KeyFilter("highway", "building") if wanted.buildings else osmium.filter.KeyFilter("highway")
     try:
         processor = (
             osmium.FileProcessor(str(path), osmium.osm.NODE | osmium.osm.WAY)
             .with_locations()
             .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
-            .with_filter(osmium.filter.KeyFilter("highway", "building"))
+            .with_filter(keep)
         )
         for way in processor:
-            tags = {t.k: t.v for t in way.tags}
+            if wanted.highways is not None and (hw := way.tags.get("highway")) is not None and hw not in wanted.highways:
+                continue
             refs = way.nodes
+            nodes = [(n.ref, loc.lat, loc.lon) if (loc := n.location).valid() else None for n in refs]
+            negative = None in nodes and any(n.ref < 0 for n in refs)  # one pass unless some lack a position
+            if not negative and not wanted.touches_bbox(nodes):  # before the tags: most of a country is outside
+                continue
+            tags = {t.k: t.v for t in way.tags}
             closed = len(refs) > 2 and refs[0].ref == refs[len(refs) - 1].ref
-            kind = _kind(tags, closed)
+            kind = wanted.kind(tags, closed)
             if kind is None:
                 continue
-            if any(n.ref < 0 for n in refs):
+            if negative:
                 waiting.append((kind, way.id, tags, [n.ref for n in refs]))
                 continue
-            nodes = [(n.ref, n.location.lat, n.location.lon) if n.location.valid() else None for n in refs]
             (roads if kind == "road" else buildings).add(way.id, tags, nodes)
         if waiting:
             coords = _node_coords(path, {r for *_, refs in waiting for r in refs})
             for kind, way_id, tags, refs in waiting:
                 nodes = [(r, *coords[r]) if r in coords else None for r in refs]
-                (roads if kind == "road" else buildings).add(way_id, tags, nodes)
+                if wanted.touches_bbox(nodes):
+                    (roads if kind == "road" else buildings).add(way_id, tags, nodes)
     except RuntimeError as exc:  # pyosmium reports every parse failure as RuntimeError
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"cannot read OSM data (truncated or corrupt?): {message}", path=path) from None
@@ -221,7 +274,7 @@ def _node_coords(path: Path, wanted: set[int]) -> dict[int, tuple[float, float]]
     return coords
 
 
-def _read_overpass_json(path: Path) -> OsmData:
+def _read_overpass_json(path: Path, wanted: _Wanted = _Wanted()) -> OsmData:
     try:
         if path.name.lower().endswith(".gz"):
             with gzip.open(path, "rt", encoding="utf-8") as f:
@@ -233,7 +286,7 @@ def _read_overpass_json(path: Path) -> OsmData:
         raise InputError(f"not valid JSON ({exc.msg}, column {exc.colno})", path=path, line=exc.lineno) from None
     except (EOFError, gzip.BadGzipFile, zlib.error, UnicodeDecodeError) as exc:
         raise InputError(f"cannot decompress or decode ({exc}); truncated download?", path=path) from None
-    return overpass_to_osmdata(doc, path=path)
+    return overpass_to_osmdata(doc, path=path, _wanted=wanted)
 
 
 def _latlon(lat: float, lon: float) -> tuple[float, float]:
@@ -247,7 +300,7 @@ def _latlon(lat: float, lon: float) -> tuple[float, float]:
     return lat_f, lon_f
 
 
-def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
+def overpass_to_osmdata(doc: object, *, path: Path | None = None, _wanted: _Wanted = _Wanted()) -> OsmData:
     """Convert a parsed Overpass JSON answer (``out;`` or ``out geom;``) to :class:`OsmData`."""
     if not isinstance(doc, dict) or not isinstance(doc.get("elements"), list):
         raise InputError("not an Overpass JSON answer: no 'elements' list", path=path)
@@ -282,7 +335,7 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None) -> OsmData:
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed way element #{index} ({exc!r})", path=path) from None
         closed = len(refs) > 2 and refs[0] == refs[-1]
-        kind = _kind(tags, closed)
-        if kind is not None:
+        kind = _wanted.kind(tags, closed)
+        if kind is not None and _wanted.touches_bbox(nodes):
             (roads if kind == "road" else buildings).add(way_id, tags, nodes)
     return OsmData(roads=roads.freeze(), buildings=buildings.freeze(), path=path)
