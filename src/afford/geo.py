@@ -18,6 +18,7 @@ this module applies it anyway.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,6 +77,23 @@ def geodesic_distance_m(lat1: ArrayLike, lon1: ArrayLike, lat2: ArrayLike, lon2:
     return np.asarray(dist, dtype=np.float64)
 
 
+def bbox_around(lat_deg: ArrayLike, lon_deg: ArrayLike, margin_m: float) -> tuple[float, float, float, float]:
+    """``(lat_min, lon_min, lat_max, lon_max)`` holding the points and every place within ``margin_m`` of the box.
+
+    The margin in longitude is taken at the box's latitude farthest from the equator, where a degree
+    is shortest, so it is at least ``margin_m`` everywhere in the box.
+    """
+    lat = np.asarray(lat_deg, np.float64)
+    lon = np.asarray(lon_deg, np.float64)
+    if lat.size == 0:
+        raise ValueError("cannot bound no points")
+    dlat = margin_m / 110_574.0  # metres per degree of latitude at the equator, the fewest anywhere
+    lat_min, lat_max = max(float(lat.min()) - dlat, -90.0), min(float(lat.max()) + dlat, 90.0)
+    widest = min(max(abs(lat_min), abs(lat_max)), 89.9)
+    dlon = margin_m / (111_320.0 * math.cos(math.radians(widest)))
+    return lat_min, max(float(lon.min()) - dlon, -180.0), lat_max, min(float(lon.max()) + dlon, 180.0)
+
+
 def destination(lat: ArrayLike, lon: ArrayLike, bearing_deg: ArrayLike, distance_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """Point reached from ``(lat, lon)`` along the geodesic at ``bearing_deg`` (true) for ``distance_m``.
 
@@ -99,6 +117,7 @@ class LocalFrame:
     lon0_deg: float
     _fwd: pyproj.Transformer = field(init=False, repr=False, compare=False)
     _inv: pyproj.Transformer = field(init=False, repr=False, compare=False)
+    _proj: pyproj.Proj | None = field(init=False, repr=False, compare=False, default=None)
 
     def __post_init__(self) -> None:
         if not (-90.0 < self.lat0_deg < 90.0 and -180.0 <= self.lon0_deg <= 180.0):
@@ -137,6 +156,19 @@ class LocalFrame:
         """Unproject frame metres to WGS84 degrees; returns ``(lat, lon)``."""
         lon, lat = self._inv.transform(np.asarray(x_m, np.float64), np.asarray(y_m, np.float64))
         return np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+
+    def scale_factor(self, lat_deg: ArrayLike, lon_deg: ArrayLike) -> FloatArray:
+        """Point scale of the frame: frame metres per true metre at each point (1 at the origin's meridian).
+
+        The projection is conformal, so one number holds for every direction; it grows with the
+        distance ``x`` from the central meridian, about ``1 + x**2 / (2 R**2)``: 1.0006 at 200 km,
+        1.06 at 2,170 km. Distances read in the frame are that much too long there (from pyproj's
+        ``Proj.get_factors``).
+        """
+        if self._proj is None:
+            object.__setattr__(self, "_proj", pyproj.Proj(self._fwd.target_crs))
+        factors = self._proj.get_factors(np.asarray(lon_deg, np.float64), np.asarray(lat_deg, np.float64))
+        return np.asarray(factors.meridional_scale, np.float64)
 
     def convergence_deg(self, x_m: ArrayLike, y_m: ArrayLike) -> FloatArray:
         """Grid bearing of true north at frame points (the meridian convergence), degrees.

@@ -21,6 +21,7 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(227, "--size", help="View width and height in pixels."),
         fov: float = typer.Option(100.0, "--fov", help="Horizontal field of view, degrees."),
         quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of the views."),
+        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads with a node in this box (a city out of a country extract; needed where the map spans more than ~500 km east-west)."),
     ) -> None:
         """Crop every panorama to perspective views, label them from OSM, and write DIR/images + DIR/views.parquet."""
         import time
@@ -40,6 +41,7 @@ def register(app: typer.Typer) -> None:
         from afford.imagery.crop import CropConfig
         from afford.label import summarize
         from afford.osm import RoadNetwork
+        from afford.osm.overpass import parse_bbox
 
         offsets = None
         if yaw_offsets:
@@ -52,7 +54,7 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True)
         t0 = time.perf_counter()
         with console.status(f"reading {osm}"):
-            network = RoadNetwork.from_file(osm)
+            network = RoadNetwork.from_file(osm, buildings=False, bbox=None if bbox is None else parse_bbox(bbox))
         panoramas = open_source(source)
         provenance = {"source": source, "osm": str(osm)}
         if hasattr(panoramas, "describe"):  # the renderer: its config and map (not run-dependent scene timings)

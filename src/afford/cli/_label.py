@@ -25,9 +25,11 @@ def register(app: typer.Typer) -> None:
 
         from afford._errors import InputError
         from afford.cli._summary import print_label_summary
-        from afford.label import LabelConfig, label_views, summarize
+        from afford.geo import bbox_around
+        from afford.label import LabelConfig, label_views_in_map, summarize
         from afford.label.io import check_table_path, read_view_table, write_label_table
-        from afford.osm import RoadNetwork
+        from afford.label.regions import TILE_MARGIN_M
+        from afford.osm import RoadConfig, read_osm
 
         check_table_path(out)  # before any work: a bad --out must not cost a whole labelling run
         console = Console(stderr=True)
@@ -45,9 +47,13 @@ def register(app: typer.Typer) -> None:
                 cfg = LabelConfig.from_dict(values)
             except InputError as exc:  # unknown keys, bad values: name the file
                 raise InputError(exc.reason, path=config) from None
+        road = RoadConfig()
         with console.status(f"reading {osm}"):
-            network = RoadNetwork.from_file(osm)
+            # the roads near the views only: a city's views against a country extract keep the city's
+            # roads in memory, in a frame centred on them (label_views_in_map tiles views spread wider)
+            box = bbox_around(table["lat"], table["lon"], TILE_MARGIN_M) if len(table) else None
+            data = read_osm(osm, highways=road.drivable_highways, buildings=False, bbox=box)
         with console.status(f"labelling {len(table):,} views"):
-            labels = label_views(network, table, cfg, diagnostics=diagnostics)
-        write_label_table(labels, out, config={"label": cfg.to_dict(), "road": network.config.to_dict(), "osm": str(osm)})
+            labels = label_views_in_map(data, table, cfg, road_config=road, diagnostics=diagnostics)
+        write_label_table(labels, out, config={"label": cfg.to_dict(), "road": road.to_dict(), "osm": str(osm)})
         print_label_summary(summarize(labels), title=f"{out}: {len(labels):,} views")

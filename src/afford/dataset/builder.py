@@ -45,6 +45,7 @@ from afford.geo import grid_bearing_deg, wrap_deg
 from afford.imagery.base import Panorama, PanoramaSource, check_pano_id, is_blank_or_partial
 from afford.imagery.crop import CropConfig, Cropper, PanoTilt
 from afford.label import LabelConfig, label_views
+from afford.label.labeller import check_frame_scale
 from afford.osm import RoadNetwork
 
 log = logging.getLogger(__name__)
@@ -317,6 +318,9 @@ def _chunks(it: Iterator[Panorama], size: int) -> Iterator[list[Panorama]]:
 def _build_chunk(fresh, network, out, config, cropper, pool, source):
     """Crop/render and write the views of one chunk; return (view rows, skipped records)."""
     skipped: list[dict[str, str]] = []
+    # before any crop is written: a map whose frame stretches distances here is refused (label_views would, later)
+    check_frame_scale(network, np.array([p.lat for p in fresh]), np.array([p.lon for p in fresh]),
+                      np.array([p.pano_id for p in fresh], dtype=object))
     jobs = [(p, yaw_offsets(p, network, config)) for p in fresh]
     render = getattr(source, "render_views", None)
     results = list(pool.map(lambda job: _one_pano(job[0], job[1], out, config, cropper, render), jobs))

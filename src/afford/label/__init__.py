@@ -2,6 +2,7 @@
 
 from afford.label.affordances import AFFORDANCES, BY_NAME, TASK_NAMES, Affordance, parse_tasks
 from afford.label.labeller import LABEL_COLUMNS, LabelConfig, label_views, summarize
+from afford.label.regions import label_views_in_map
 
 __all__ = [
     "AFFORDANCES",
@@ -11,6 +12,7 @@ __all__ = [
     "Affordance",
     "LabelConfig",
     "label_views",
+    "label_views_in_map",
     "parse_tasks",
     "summarize",
 ]

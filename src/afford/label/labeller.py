@@ -36,6 +36,10 @@ DIAGNOSTIC_COLUMNS = (
     "dead_end_ahead_m", "ray_clear", "near_junction", "legal_heading_angle_deg",
 )
 STATUS_OK, STATUS_NO_ROAD, STATUS_AMBIGUOUS = "ok", "no_road", "ambiguous"
+#: :func:`label_views` refuses views where the network's frame stretches distances by more than this
+#: share (0.1 %: about 285 km east or west of the frame's centre). A frame centred on a country
+#: reads distances 6 % long 2,000 km out, and moves 3 % of the intersection labels there.
+MAX_SCALE_ERROR = 1e-3
 
 
 @dataclass(frozen=True)
@@ -164,6 +168,7 @@ def label_views(
     n = len(v["lat"])
     cfg = config
     x, y = network.frame.to_xy(v["lat"], v["lon"])
+    _check_scale(network, v, x)
     conv = network.frame.convergence_at_deg(v["lat"], v["lon"], x, y)
     heading = v["heading_deg"] + conv
     travel = v["travel_heading_deg"] + conv
@@ -191,6 +196,37 @@ def label_views(
 
 
 # ---------------------------------------------------------------------- steps
+def check_frame_scale(network: RoadNetwork, lat_deg: np.ndarray, lon_deg: np.ndarray, ids: np.ndarray) -> None:
+    """Raise :class:`InputError` where the network's frame reads distances at a position (``ids`` names
+    them) more than :data:`MAX_SCALE_ERROR` long; :func:`label_views` calls it on its views."""
+    lat, lon = np.asarray(lat_deg, np.float64).reshape(-1), np.asarray(lon_deg, np.float64).reshape(-1)
+    x, _ = network.frame.to_xy(lat, lon)
+    _check_scale(network, {"lat": lat, "lon": lon, "view_id": np.asarray(ids, dtype=object).reshape(-1)}, x)
+
+
+def _check_scale(network: RoadNetwork, v: dict[str, np.ndarray], x: np.ndarray) -> None:
+    """:func:`check_frame_scale` for views whose frame ``x`` is known.
+
+    The error grows with the distance from the central meridian (``x``), so only the views farthest
+    out are asked (pyproj's factors cost about as much as labelling).
+    """
+    if len(x) == 0:
+        return
+    far = np.argpartition(-np.abs(x), min(8, len(x)) - 1)[:8]
+    k = network.frame.scale_factor(v["lat"][far], v["lon"][far])
+    worst = int(np.argmax(np.abs(k - 1)))
+    if abs(k[worst] - 1) > MAX_SCALE_ERROR:
+        i = int(far[worst])
+        raise InputError(
+            f"view {v['view_id'][i]!r} lies {abs(x[i]) / 1000:,.0f} km east or west of the centre of the map's frame "
+            f"({network.frame.lat0_deg:.3f}, {network.frame.lon0_deg:.3f}), where the frame reads distances "
+            f"{100 * (k[worst] - 1):.2f} % long (limit {100 * MAX_SCALE_ERROR:g} %): label with "
+            "label_views_in_map (afford label does), or read only the map around the views "
+            "(RoadNetwork.from_file(..., bbox=...), afford build-dataset --bbox)",
+            path=network.source,
+        )
+
+
 def _match(network: RoadNetwork, x: np.ndarray, y: np.ndarray, ref_deg: np.ndarray, has_travel: np.ndarray,
            cfg: LabelConfig):
     """Nearest drivable road within ``max_match_m``; roads within ``match_tie_m`` of it compete on alignment.

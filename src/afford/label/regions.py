@@ -1,0 +1,112 @@
+"""Labelling views anywhere in a map of any extent, a city or a country.
+
+A :class:`~afford.osm.RoadNetwork` measures in one transverse Mercator frame, which reads distances
+too long away from its central meridian (``LocalFrame.scale_factor``: 0.06 % at 200 km, 6 % at
+2,170 km), so :func:`~afford.label.label_views` refuses views where that exceeds 0.1 %.
+:func:`label_views_in_map` labels views against networks of the roads near them instead: one
+network when a frame centred on all the views holds them within :data:`TILE_SCALE_ERROR`, else one
+per 1 x 1 degree cell of views. Each network holds every way with a node within
+:data:`TILE_MARGIN_M` of its views' box: 20 times the farthest the labels look along a road
+(``intersection_search_m``, 100 m), so no label sees the cut.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from afford._errors import InputError
+from afford.geo import LocalFrame, bbox_around
+from afford.label.labeller import (
+    LabelConfig,
+    _empty_result,
+    _Reasons,
+    _to_frame,
+    _view_arrays,
+    label_views,
+)
+from afford.osm import OsmData, RoadConfig, RoadNetwork
+
+#: Ways within this distance of a network's views belong to it.
+TILE_MARGIN_M = 2_000.0
+#: One network serves all views while its frame's scale error stays below this at each (0.01 %).
+TILE_SCALE_ERROR = 1e-4
+#: Otherwise views are grouped in cells of this many degrees of latitude and longitude (at most
+#: ~60 km from a cell's centre, a scale error under 5e-5).
+TILE_DEG = 1.0
+
+
+def label_views_in_map(
+    data: OsmData,
+    views: pd.DataFrame | Mapping[str, Any],
+    config: LabelConfig = LabelConfig(),
+    *,
+    road_config: RoadConfig = RoadConfig(),
+    diagnostics: bool = False,
+) -> pd.DataFrame:
+    """:func:`~afford.label.label_views` for views anywhere in ``data``, however wide the map.
+
+    Parameters
+    ----------
+    data
+        Ways read with :func:`afford.osm.read_osm` (with ``bbox=bbox_around(views, TILE_MARGIN_M)``
+        a country extract keeps only the roads near the views).
+    views, config, diagnostics
+        As for :func:`~afford.label.label_views`.
+    road_config
+        Which ways are drivable.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The rows :func:`~afford.label.label_views` gives, in input order. Views far from every road
+        (a cell with no drivable way) are ``no_road``.
+
+    Raises
+    ------
+    InputError
+        No drivable way lies near any view.
+    """
+    v = _view_arrays(views)
+    n = len(v["lat"])
+    if n == 0:
+        return _no_road(v["view_id"], diagnostics)
+    groups = [np.arange(n)]
+    frame = LocalFrame.around(v["lat"], v["lon"])
+    k = frame.scale_factor(v["lat"], v["lon"])
+    if np.abs(k - 1).max() > TILE_SCALE_ERROR:
+        cells = np.column_stack([np.floor(v["lat"] / TILE_DEG), np.floor(v["lon"] / TILE_DEG)])
+        _, cell_of = np.unique(cells, axis=0, return_inverse=True)
+        order = np.argsort(cell_of.reshape(-1), kind="stable")
+        groups = np.split(order, np.flatnonzero(np.diff(cell_of.reshape(-1)[order])) + 1)
+    parts: list[pd.DataFrame] = []
+    built = 0
+    for rows in groups:
+        sub = {key: col[rows] for key, col in v.items()}
+        box = bbox_around(sub["lat"], sub["lon"], TILE_MARGIN_M)
+        near = OsmData(roads=data.roads.subset(data.roads.touching(box)),
+                       buildings=data.buildings.subset(np.zeros(len(data.buildings), dtype=bool)), path=data.path)
+        if not any(road_config.is_drivable(t) for t in near.roads.tags):
+            parts.append(_no_road(sub["view_id"], diagnostics))
+            continue
+        network = RoadNetwork.from_osm(near, road_config)
+        parts.append(label_views(network, sub, config, diagnostics=diagnostics))
+        built += 1
+    if not built:
+        raise InputError(f"no drivable roads within {TILE_MARGIN_M:,.0f} m of any view "
+                         "(highway classes: see RoadConfig)", path=data.path)
+    out = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+    if len(groups) > 1:
+        out = out.iloc[np.argsort(np.concatenate(groups), kind="stable")].reset_index(drop=True)
+    return out
+
+
+def _no_road(view_id: np.ndarray, diagnostics: bool) -> pd.DataFrame:
+    out = _empty_result(len(view_id), view_id, diagnostics)
+    reasons = _Reasons(len(view_id))
+    reasons.add(np.arange(len(view_id)), np.ones(len(view_id), dtype=bool), "no_road")
+    out["reasons"] = reasons.strings()
+    return _to_frame(out, diagnostics)
