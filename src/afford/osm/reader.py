@@ -18,6 +18,7 @@ import zlib
 from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
+from sys import intern
 
 import numpy as np
 
@@ -242,7 +243,8 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
             negative = None in nodes and any(n.ref < 0 for n in refs)  # one pass unless some lack a position
             if not negative and not wanted.touches_bbox(nodes):  # before the tags: most of a country is outside
                 continue
-            tags = {t.k: t.v for t in way.tags}
+            # interned: keys and most values repeat from way to way (a quarter of the memory of a country's roads)
+            tags = {intern(t.k): intern(t.v) for t in way.tags}
             closed = len(refs) > 2 and refs[0].ref == refs[len(refs) - 1].ref
             kind = wanted.kind(tags, closed)
             if kind is None:
@@ -323,7 +325,7 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None, _wanted: _Want
             raw_tags = el.get("tags") or {}
             if not isinstance(raw_tags, dict):
                 raise TypeError(f"'tags' is a {type(raw_tags).__name__}, not an object")
-            tags = {str(k): str(v) for k, v in raw_tags.items()}
+            tags = {intern(str(k)): intern(str(v)) for k, v in raw_tags.items()}
             refs = [int(r) for r in el.get("nodes", [])]
             geometry = el.get("geometry")
             if geometry and len(geometry) == len(refs):
