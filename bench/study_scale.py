@@ -15,7 +15,8 @@ Each size is measured in a fresh child process (so its peak memory is its own):
 * one copy's roads read out of the whole map with a bbox (what ``afford label`` reads for a city's
   views against a country extract);
 * what a user would otherwise use: pyrosm's ``OSM(path).get_network("driving")`` (GeoDataFrame of
-  the drivable ways), timed and measured the same way, where it finishes within its time limit.
+  the drivable ways; its threaded out-of-core engine, its result cache for the file cleared first, so
+  the read is cold), timed and measured the same way, where it finishes within its time limit.
 
 Then one copy's labels in a US-wide map: a single frame centred on the whole map against the
 copy's own network, and ``label_views_in_map`` (what ``afford label`` runs) against the copy's own.
@@ -138,6 +139,7 @@ print(json.dumps({"read_s": t_read, "ways": len(data.roads), "road_km": net.summ
 CHILD_PYROSM = r"""
 import json, resource, sys, time
 import pyrosm
+pyrosm.OSM.clear_cache(sys.argv[1])  # its out-of-core engine keeps each read's result: time a cold read
 t = time.perf_counter(); edges = pyrosm.OSM(sys.argv[1]).get_network("driving"); t_read = time.perf_counter() - t
 print(json.dumps({"read_s": t_read, "rows": 0 if edges is None else len(edges),
                   "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))

@@ -87,3 +87,15 @@ def test_train_bench_compares_paper_at_afford_nets_batch(monkeypatch):
     assert calls == [("paper", 227, batch, False, False), ("paper", 227, batch, True, True)]
     text = buf.getvalue()
     assert f"at equal batch {batch}" in text and "afford-net is 100x faster" in text and text.count("met") == 2
+
+
+def test_osm_bench_reads_the_same_roads_each_way():
+    import io
+
+    from rich.console import Console
+
+    console = Console(file=io.StringIO(), width=200)
+    _bench("bench_osm").run(console, quick=True)
+    text = console.file.getvalue()
+    assert "292 km of road" in text and "965 ways kept" in text and "7,250 ways, no graph" in text
+    assert "failed" not in text and "not finished" not in text
