@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -112,3 +114,27 @@ def test_afford_label_labels_a_continent_wide_map(wide_map, tmp_path, capsys):
     for region in REGIONS:  # the same labels in each region: the frame is true wherever views are
         assert got.loc[f"{region}-a0", "distance_to_intersection_m"] == 20.0
         assert got.loc[f"{region}-a0"].drop("way_id").equals(got.loc["mid-a0"].drop("way_id"))
+
+
+def test_osm_info_says_how_far_one_frame_stretches_the_map(wide_map, tmp_path, capsys):
+    assert main(["osm", "info", str(wide_map)]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "frame centre (lat, lon) │ 37.0000, -95.9" in out
+    assert re.search(r"one frame stretches this map's distances by up to 4\.\d\d %", out) and "takes --bbox" in out
+    assert main(["osm", "info", str(_region_map(tmp_path, "east"))]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "stretch at the widest node, % │ 0.0000" in out and "one frame stretches" not in out
+
+
+def test_a_road_whose_nodes_lie_far_outside_the_box_still_labels_its_views(tmp_path):
+    b = OsmBuilder()  # a straight rural road, nodes 12 km apart, and a view halfway between them
+    b.node("a", 0, -6000), b.node("z", 0, 6000)
+    b.way(1, ["a", "z"], highway="tertiary")
+    path = b.write(tmp_path / "rural.osm")
+    views = pd.DataFrame([view("v", 1.0, 0.0, 0.0, 0.0)])
+    views_csv = tmp_path / "views.csv"
+    views.to_csv(views_csv, index=False)
+    out = tmp_path / "labels.csv"
+    assert main(["label", "--osm", str(path), "--views", str(views_csv), "--out", str(out)]) == 0
+    assert pd.read_csv(out)["status"].tolist() == ["ok"]  # neither node lies within 2 km of the view
+    pd.testing.assert_frame_equal(label_views_in_map(read_osm(path), views), label_views(RoadNetwork.from_file(path), views))

@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(227, "--size", help="View width and height in pixels."),
         fov: float = typer.Option(100.0, "--fov", help="Horizontal field of view, degrees."),
         quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of the views."),
-        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads with a node in this box (a city out of a country extract; needed where the map spans more than ~500 km east-west)."),
+        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads that reach into this box (a city out of a country extract; needed where the map spans more than ~500 km east-west)."),
     ) -> None:
         """Crop every panorama to perspective views, label them from OSM, and write DIR/images + DIR/views.parquet."""
         import time

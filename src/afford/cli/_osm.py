@@ -39,9 +39,11 @@ def fetch(
 @osm_app.command("info")
 def info(osm: Path = typer.Argument(..., help="Map file (.osm, .osm.pbf, Overpass .json...).")) -> None:
     """Print a map's drivable network: ways, edges, junctions, dead ends, kilometres of road."""
+    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
+    from afford.label.labeller import MAX_SCALE_ERROR
     from afford.osm import RoadNetwork
 
     net = RoadNetwork.from_file(osm, buildings=False)
@@ -51,7 +53,16 @@ def info(osm: Path = typer.Argument(..., help="Map file (.osm, .osm.pbf, Overpas
     table.add_column("value", justify="right")
     for key, value in net.summary().items():
         table.add_row(key, f"{value:,.1f}" if isinstance(value, float) else f"{value:,}")
+    # how far one frame holds this map: its scale error grows away from the central meridian (docs/scale.md)
+    edge = int(np.argmax(np.abs(net.node_xy[:, 0])))
+    k = float(net.frame.scale_factor(*net.frame.to_latlon(net.node_xy[edge, 0], net.node_xy[edge, 1])))
+    table.add_row("frame centre (lat, lon)", f"{net.frame.lat0_deg:.4f}, {net.frame.lon0_deg:.4f}")
+    table.add_row("distance stretch at the widest node, %", f"{100 * (k - 1):.4f}")
     Console().print(table)
+    if k - 1 > MAX_SCALE_ERROR:
+        Console().print(f"[yellow]one frame stretches this map's distances by up to {100 * (k - 1):.2f} %: label_views "
+                        f"refuses views beyond {100 * MAX_SCALE_ERROR:g} %; afford label reads the roads around its "
+                        "views, build-dataset takes --bbox (docs/scale.md)[/yellow]")
 
 
 def register(app: typer.Typer) -> None:

@@ -5,8 +5,8 @@ too long away from its central meridian (``LocalFrame.scale_factor``: 0.06 % at 
 2,170 km), so :func:`~afford.label.label_views` refuses views where that exceeds 0.1 %.
 :func:`label_views_in_map` labels views against networks of the roads near them instead: one
 network when a frame centred on all the views holds them within :data:`TILE_SCALE_ERROR`, else one
-per 1 x 1 degree cell of views. Each network holds every way with a node within
-:data:`TILE_MARGIN_M` of its views' box: 20 times the farthest the labels look along a road
+per 1 x 1 degree cell of views. Each network holds every way whose bounding box overlaps its
+views' box grown by :data:`TILE_MARGIN_M`: 20 times the farthest the labels look along a road
 (``intersection_search_m``, 100 m), so no label sees the cut.
 """
 
@@ -84,10 +84,11 @@ def label_views_in_map(
         groups = np.split(order, np.flatnonzero(np.diff(cell_of.reshape(-1)[order])) + 1)
     parts: list[pd.DataFrame] = []
     built = 0
+    bounds = data.roads.bounds()  # once: each tile then costs one pass over the ways, not their nodes
     for rows in groups:
         sub = {key: col[rows] for key, col in v.items()}
         box = bbox_around(sub["lat"], sub["lon"], TILE_MARGIN_M)
-        near = OsmData(roads=data.roads.subset(data.roads.touching(box)),
+        near = OsmData(roads=data.roads.subset(data.roads.touching(box, bounds)),
                        buildings=data.buildings.subset(np.zeros(len(data.buildings), dtype=bool)), path=data.path)
         if not any(road_config.is_drivable(t) for t in near.roads.tags):
             parts.append(_no_road(sub["view_id"], diagnostics))

@@ -136,12 +136,12 @@ class RoadNetwork:
 
         Only the ways of ``config.drivable_highways`` are read (the rest never reach Python), building
         footprints only with ``buildings`` (the renderer draws them; labels do not use them), and with
-        ``bbox`` (``lat_min, lon_min, lat_max, lon_max``) only the ways with a node inside: the network
+        ``bbox`` (``lat_min, lon_min, lat_max, lon_max``) only the ways whose bounding box overlaps it: the network
         of a city out of a country extract, its frame centred on the city.
         """
         data = read_osm(path, highways=config.drivable_highways, buildings=buildings, bbox=bbox)
         if bbox is not None and not any(config.is_drivable(t) for t in data.roads.tags):
-            raise InputError(f"no drivable roads in this map with a node inside bbox {tuple(bbox)} (S, W, N, E)", path=path)
+            raise InputError(f"no drivable roads in this map reach into bbox {tuple(bbox)} (S, W, N, E)", path=path)
         return cls.from_osm(data, config, frame=frame)
 
     @classmethod

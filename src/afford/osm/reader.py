@@ -52,13 +52,22 @@ class OsmWays:
         """Slice of the flat node arrays belonging to way ``i``."""
         return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
 
-    def touching(self, bbox: tuple[float, float, float, float]) -> np.ndarray:
-        """Boolean mask of the ways with a node inside ``(lat_min, lon_min, lat_max, lon_max)``."""
-        lat0, lon0, lat1, lon1 = bbox
-        inside = (self.lat >= lat0) & (self.lat <= lat1) & (self.lon >= lon0) & (self.lon <= lon1)
+    def bounds(self) -> np.ndarray:
+        """``(n, 4)`` bounding box of each way: ``lat_min, lon_min, lat_max, lon_max``."""
         if len(self) == 0:
-            return np.zeros(0, dtype=bool)
-        return np.logical_or.reduceat(inside, self.offsets[:-1])  # every way has >= 2 nodes
+            return np.zeros((0, 4))
+        starts = self.offsets[:-1]  # every way has >= 2 nodes
+        return np.column_stack([np.minimum.reduceat(self.lat, starts), np.minimum.reduceat(self.lon, starts),
+                                np.maximum.reduceat(self.lat, starts), np.maximum.reduceat(self.lon, starts)])
+
+    def touching(self, bbox: tuple[float, float, float, float], bounds: np.ndarray | None = None) -> np.ndarray:
+        """Boolean mask of the ways whose bounding box overlaps ``(lat_min, lon_min, lat_max, lon_max)``.
+
+        ``bounds`` (from :meth:`bounds`) saves recomputing them for many boxes. A way that crosses the
+        box between two nodes outside it overlaps too (a rural road's nodes can lie kilometres apart).
+        """
+        b = self.bounds() if bounds is None else bounds
+        return _overlaps(b, bbox)
 
     def subset(self, keep: np.ndarray) -> OsmWays:
         """The ways where boolean mask ``keep`` is true, in the same order."""
@@ -74,6 +83,11 @@ class OsmWays:
             lat=self.lat[node_mask],
             lon=self.lon[node_mask],
         )
+
+
+def _overlaps(bounds: np.ndarray, bbox: tuple[float, float, float, float]) -> np.ndarray:
+    lat0, lon0, lat1, lon1 = bbox
+    return (bounds[:, 0] <= lat1) & (bounds[:, 2] >= lat0) & (bounds[:, 1] <= lon1) & (bounds[:, 3] >= lon0)
 
 
 @dataclass(frozen=True)
@@ -151,11 +165,15 @@ class _Wanted:
     bbox: tuple[float, float, float, float] | None = None  # lat_min, lon_min, lat_max, lon_max
 
     def touches_bbox(self, nodes: list[tuple[int, float, float] | None]) -> bool:
-        """True without a box, or when a node with a position lies inside it (the whole way is kept then)."""
+        """True without a box, or when the bounding box of the nodes with a position overlaps it."""
         if self.bbox is None:
             return True
+        lats = [n[1] for n in nodes if n is not None]
+        if not lats:
+            return False
+        lons = [n[2] for n in nodes if n is not None]
         lat0, lon0, lat1, lon1 = self.bbox
-        return any(n is not None and lat0 <= n[1] <= lat1 and lon0 <= n[2] <= lon1 for n in nodes)
+        return min(lats) <= lat1 and max(lats) >= lat0 and min(lons) <= lon1 and max(lons) >= lon0
 
     def kind(self, tags: dict[str, str], closed: bool) -> str | None:
         if "highway" in tags:
@@ -180,8 +198,8 @@ def read_osm(path: str | Path, *, highways: Collection[str] | None = None, build
     buildings
         Read building footprints (only the renderer draws them; labelling does not need them).
     bbox
-        ``(lat_min, lon_min, lat_max, lon_max)``: keep only the ways with a node inside (each whole,
-        never cut at the edge). Reading a city's roads from a country extract keeps the city's in
+        ``(lat_min, lon_min, lat_max, lon_max)``: keep only the ways whose bounding box overlaps it
+        (each whole, never cut at the edge; a way crossing the box between two nodes outside is kept). Reading a city's roads from a country extract keeps the city's in
         memory only (libosmium still indexes every node's position while it reads).
 
     Raises
