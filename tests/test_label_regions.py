@@ -138,3 +138,15 @@ def test_a_road_whose_nodes_lie_far_outside_the_box_still_labels_its_views(tmp_p
     assert main(["label", "--osm", str(path), "--views", str(views_csv), "--out", str(out)]) == 0
     assert pd.read_csv(out)["status"].tolist() == ["ok"]  # neither node lies within 2 km of the view
     pd.testing.assert_frame_equal(label_views_in_map(read_osm(path), views), label_views(RoadNetwork.from_file(path), views))
+
+
+def test_labels_do_not_depend_on_the_chunks_they_are_labelled_in(wide_map, monkeypatch):
+    import afford.label.regions as regions
+
+    views = _views(list(REGIONS))
+    whole = label_views_in_map(read_osm(wide_map), views, diagnostics=True)
+    monkeypatch.setattr(regions, "CHUNK_VIEWS", 2)
+    steps: list[int] = []
+    chunked = label_views_in_map(read_osm(wide_map), views, diagnostics=True, progress=steps.append)
+    pd.testing.assert_frame_equal(chunked, whole)
+    assert sum(steps) == len(views) and max(steps) == 2 and len(steps) == 3 * 5  # 3 regions x 9 views in 2s

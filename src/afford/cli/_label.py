@@ -22,6 +22,13 @@ def register(app: typer.Typer) -> None:
         import json
 
         from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+        )
 
         from afford._errors import InputError
         from afford.cli._summary import print_label_summary
@@ -53,7 +60,10 @@ def register(app: typer.Typer) -> None:
             # roads in memory, in a frame centred on them (label_views_in_map tiles views spread wider)
             box = bbox_around(table["lat"], table["lon"], TILE_MARGIN_M) if len(table) else None
             data = read_osm(osm, highways=road.drivable_highways, buildings=False, bbox=box)
-        with console.status(f"labelling {len(table):,} views"):
-            labels = label_views_in_map(data, table, cfg, road_config=road, diagnostics=diagnostics)
+        with Progress(TextColumn("[bold]labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("views"),
+                      TimeElapsedColumn(), console=console, transient=True) as bar:
+            task = bar.add_task("label", total=len(table))
+            labels = label_views_in_map(data, table, cfg, road_config=road, diagnostics=diagnostics,
+                                        progress=lambda n: bar.advance(task, n))
         write_label_table(labels, out, config={"label": cfg.to_dict(), "road": road.to_dict(), "osm": str(osm)})
         print_label_summary(summarize(labels), title=f"{out}: {len(labels):,} views")

@@ -12,7 +12,7 @@ views' box grown by :data:`TILE_MARGIN_M`: 20 times the farthest the labels look
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -37,6 +37,8 @@ TILE_SCALE_ERROR = 1e-4
 #: Otherwise views are grouped in cells of this many degrees of latitude and longitude (at most
 #: ~60 km from a cell's centre, a scale error under 5e-5).
 TILE_DEG = 1.0
+#: Views are labelled this many at a time (a progress bar's step; about 3 s each on one core).
+CHUNK_VIEWS = 100_000
 
 
 def label_views_in_map(
@@ -46,6 +48,7 @@ def label_views_in_map(
     *,
     road_config: RoadConfig = RoadConfig(),
     diagnostics: bool = False,
+    progress: Callable[[int], None] | None = None,
 ) -> pd.DataFrame:
     """:func:`~afford.label.label_views` for views anywhere in ``data``, however wide the map.
 
@@ -58,6 +61,9 @@ def label_views_in_map(
         As for :func:`~afford.label.label_views`.
     road_config
         Which ways are drivable.
+    progress
+        Called with the number of views just labelled, every :data:`CHUNK_VIEWS` views or fewer
+        (a progress bar; labels do not depend on the chunks).
 
     Returns
     -------
@@ -92,15 +98,21 @@ def label_views_in_map(
                        buildings=data.buildings.subset(np.zeros(len(data.buildings), dtype=bool)), path=data.path)
         if not any(road_config.is_drivable(t) for t in near.roads.tags):
             parts.append(_no_road(sub["view_id"], diagnostics))
+            if progress is not None:
+                progress(len(rows))
             continue
         network = RoadNetwork.from_osm(near, road_config)
-        parts.append(label_views(network, sub, config, diagnostics=diagnostics))
+        for start in range(0, len(rows), CHUNK_VIEWS):
+            chunk = {key: col[start:start + CHUNK_VIEWS] for key, col in sub.items()}
+            parts.append(label_views(network, chunk, config, diagnostics=diagnostics))
+            if progress is not None:
+                progress(len(chunk["lat"]))
         built += 1
     if not built:
         raise InputError(f"no drivable roads within {TILE_MARGIN_M:,.0f} m of any view "
                          "(highway classes: see RoadConfig)", path=data.path)
     out = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
-    if len(groups) > 1:
+    if len(groups) > 1:  # back to input order
         out = out.iloc[np.argsort(np.concatenate(groups), kind="stable")].reset_index(drop=True)
     return out
 
