@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 from pathlib import Path
 
 import cv2
@@ -222,7 +221,7 @@ def test_cli_build_split_show(world, tmp_path, capsys):
                  "--yaw-offsets", "a,b"]) == 2
 
 
-def test_build_dataset_against_a_map_a_continent_wide_needs_its_bbox(world, tmp_path, capsys):
+def test_build_dataset_against_a_map_a_continent_wide(world, tmp_path, capsys):
     _, folder, osm = world
     b = OsmBuilder()  # the same T junction, and another one 2,170 km east: the frame centres between them
     b.node("s", 0, -100), b.node("j", 0, 0), b.node("n", 0, 100), b.node("e", 100, 0)
@@ -232,17 +231,23 @@ def test_build_dataset_against_a_map_a_continent_wide_needs_its_bbox(world, tmp_
     b.node("s2", 0, -100), b.node("n2", 0, 100)
     b.way(3, ["s2", "n2"], highway="residential")
     wide = b.write(tmp_path / "wide.osm")
+    # the library refuses the whole map's network before any crop is written: one frame cannot hold it
+    with pytest.raises(InputError, match=r"view 'p00' lies 1,0\d\d km east or west .* 1\.\d\d % long"):
+        build_dataset(LocalFolderSource(folder), RoadNetwork.from_file(wide), tmp_path / "refused",
+                      BuildConfig(yaw_offsets_deg=(0.0, 180.0)))
+    assert not list((tmp_path / "refused").rglob("*.jpg"))
+    # the command knows a folder's positions first and reads the map around them; or takes --bbox
     args = ["build-dataset", "--source", str(folder), "--yaw-offsets", "0,180"]
-    assert main([*args, "--osm", str(wide), "--out", str(tmp_path / "refused")]) == 2
-    assert re.search(r"view 'p00' lies 1,0\d\d km east or west .* 1\.\d\d % long", capsys.readouterr().err)
-    assert not list((tmp_path / "refused").rglob("*.jpg"))  # refused before any crop was written
-    box = f"{59.99},{5.9},{60.01},{6.0}"
-    assert main([*args, "--osm", str(wide), "--bbox", box, "--out", str(tmp_path / "boxed")]) == 0
+    assert main([*args, "--osm", str(wide), "--out", str(tmp_path / "auto")]) == 0
+    assert "one frame cannot hold this map where the panoramas are" in capsys.readouterr().err
+    assert main([*args, "--osm", str(wide), "--bbox", "59.99,5.9,60.01,6.0", "--out", str(tmp_path / "boxed")]) == 0
     assert main([*args, "--osm", str(osm), "--out", str(tmp_path / "local")]) == 0
+    assert "one frame cannot hold" not in capsys.readouterr().err
     label_cols = ["view_id", "status", "heading_angle_deg", "distance_to_intersection_m", "intersection_ahead",
                   "num_lanes", "bike_lane", "offset_m"]
-    boxed, local = (pd.read_parquet(tmp_path / d / "views.parquet")[label_cols] for d in ("boxed", "local"))
-    pd.testing.assert_frame_equal(boxed, local)
+    local = pd.read_parquet(tmp_path / "local" / "views.parquet")[label_cols]
+    for d in ("auto", "boxed"):
+        pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / d / "views.parquet")[label_cols], local)
     assert main([*args, "--osm", str(wide), "--bbox", "1,2,3", "--out", str(tmp_path / "bad")]) == 2
 
 

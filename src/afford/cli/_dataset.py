@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(227, "--size", help="View width and height in pixels."),
         fov: float = typer.Option(100.0, "--fov", help="Horizontal field of view, degrees."),
         quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of the views."),
-        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads that reach into this box (a city out of a country extract; needed where the map spans more than ~500 km east-west)."),
+        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads that reach into this box (a city out of a country extract). A local folder whose panoramas the map's one frame cannot hold (the map spans more than ~500 km east-west) gets the box around them by itself."),
     ) -> None:
         """Crop every panorama to perspective views, label them from OSM, and write DIR/images + DIR/views.parquet."""
         import time
@@ -38,8 +38,11 @@ def register(app: typer.Typer) -> None:
         from afford._errors import InputError
         from afford.cli._summary import print_label_summary
         from afford.dataset.builder import BuildConfig, build_dataset, open_source
+        from afford.geo import bbox_around
         from afford.imagery.crop import CropConfig
         from afford.label import summarize
+        from afford.label.labeller import MAX_SCALE_ERROR, frame_scale_error
+        from afford.label.regions import TILE_MARGIN_M
         from afford.osm import RoadNetwork
         from afford.osm.overpass import parse_bbox
 
@@ -53,9 +56,19 @@ def register(app: typer.Typer) -> None:
                              crop=CropConfig(size_px=(size, size), fov_deg=fov))
         console = Console(stderr=True)
         t0 = time.perf_counter()
+        panoramas = open_source(source)
         with console.status(f"reading {osm}"):
             network = RoadNetwork.from_file(osm, buildings=False, bbox=None if bbox is None else parse_bbox(bbox))
-        panoramas = open_source(source)
+        positions = getattr(panoramas, "positions", None)  # a local folder knows them before any image is read
+        if bbox is None and callable(positions) and len(panoramas):
+            lat, lon = positions()
+            if frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:  # a city's panoramas in a country's map
+                box = bbox_around(lat, lon, TILE_MARGIN_M)
+                console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its "
+                              f"roads near them (--bbox {box[0]:.4f},{box[1]:.4f},{box[2]:.4f},{box[3]:.4f})",
+                              soft_wrap=True)
+                with console.status(f"reading {osm} around the panoramas"):
+                    network = RoadNetwork.from_file(osm, buildings=False, bbox=box)
         provenance = {"source": source, "osm": str(osm)}
         if hasattr(panoramas, "describe"):  # the renderer: its config and map (not run-dependent scene timings)
             provenance["renderer"] = {k: v for k, v in panoramas.describe().items() if k != "scene"}

@@ -669,5 +669,10 @@ class LocalFolderSource:
         """All panorama ids, sorted."""
         return list(self._panos)
 
+    def positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lat, lon)`` degrees of every panorama, in :attr:`pano_ids` order (no image is read)."""
+        return (np.array([p.lat for p in self._panos.values()], dtype=np.float64),
+                np.array([p.lon for p in self._panos.values()], dtype=np.float64))
+
     def __repr__(self) -> str:
         return f"LocalFolderSource({str(self.root)!r}, format={self.format!r}: {len(self)} panoramas, {len(self.skipped)} skipped)"

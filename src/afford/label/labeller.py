@@ -196,6 +196,16 @@ def label_views(
 
 
 # ---------------------------------------------------------------------- steps
+def frame_scale_error(network: RoadNetwork, lat_deg: np.ndarray, lon_deg: np.ndarray) -> float:
+    """The largest ``scale factor - 1`` of the network's frame at these positions (0 for none)."""
+    lat, lon = np.asarray(lat_deg, np.float64).reshape(-1), np.asarray(lon_deg, np.float64).reshape(-1)
+    if len(lat) == 0:
+        return 0.0
+    x, _ = network.frame.to_xy(lat, lon)
+    far = np.argpartition(-np.abs(x), min(8, len(x)) - 1)[:8]
+    return float(np.max(np.abs(network.frame.scale_factor(lat[far], lon[far]) - 1)))
+
+
 def check_frame_scale(network: RoadNetwork, lat_deg: np.ndarray, lon_deg: np.ndarray, ids: np.ndarray) -> None:
     """Raise :class:`InputError` where the network's frame reads distances at a position (``ids`` names
     them) more than :data:`MAX_SCALE_ERROR` long; :func:`label_views` calls it on its views."""
