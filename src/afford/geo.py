@@ -81,17 +81,37 @@ def bbox_around(lat_deg: ArrayLike, lon_deg: ArrayLike, margin_m: float) -> tupl
     """``(lat_min, lon_min, lat_max, lon_max)`` holding the points and every place within ``margin_m`` of the box.
 
     The margin in longitude is taken at the box's latitude farthest from the equator, where a degree
-    is shortest, so it is at least ``margin_m`` everywhere in the box.
+    is shortest, so it is at least ``margin_m`` everywhere in the box. Points on both sides of the
+    antimeridian get the narrower box across it, and a box that crosses it has ``lon_min > lon_max``
+    (as in GeoJSON). A box that reaches a pole, or would be 360 degrees wide, spans every longitude.
     """
-    lat = np.asarray(lat_deg, np.float64)
-    lon = np.asarray(lon_deg, np.float64)
+    lat = np.asarray(lat_deg, np.float64).reshape(-1)
+    lon = np.asarray(lon_deg, np.float64).reshape(-1)
     if lat.size == 0:
         raise ValueError("cannot bound no points")
     dlat = margin_m / 110_574.0  # metres per degree of latitude at the equator, the fewest anywhere
-    lat_min, lat_max = max(float(lat.min()) - dlat, -90.0), min(float(lat.max()) + dlat, 90.0)
-    widest = min(max(abs(lat_min), abs(lat_max)), 89.9)
-    dlon = margin_m / (111_320.0 * math.cos(math.radians(widest)))
-    return lat_min, max(float(lon.min()) - dlon, -180.0), lat_max, min(float(lon.max()) + dlon, 180.0)
+    lat_min, lat_max = float(lat.min()) - dlat, float(lat.max()) + dlat
+    if lat_min <= -90.0 or lat_max >= 90.0:  # around a pole every longitude is near
+        return max(lat_min, -90.0), -180.0, min(lat_max, 90.0), 180.0
+    dlon = margin_m / (111_320.0 * math.cos(math.radians(max(abs(lat_min), abs(lat_max)))))
+    west, east = float(lon.min()), float(lon.max())
+    shifted = np.mod(lon, 360.0)  # the same longitudes in [0, 360): narrower where they straddle 180
+    if shifted.max() - shifted.min() < east - west:
+        west, east = float(shifted.min()), float(shifted.max())
+    west, east = west - dlon, east + dlon
+    if east - west >= 360.0:
+        return lat_min, -180.0, lat_max, 180.0
+    if -180.0 <= west and east <= 180.0:
+        return lat_min, west, lat_max, east
+    return lat_min, (west + 180.0) % 360.0 - 180.0, lat_max, (east + 180.0) % 360.0 - 180.0  # crosses 180
+
+
+def in_bbox(lat_deg: ArrayLike, lon_deg: ArrayLike, bbox: tuple[float, float, float, float]) -> NDArray[np.bool_]:
+    """Whether points lie in a box of :func:`bbox_around` (one with ``lon_min > lon_max`` crosses 180)."""
+    lat, lon = np.asarray(lat_deg, np.float64), np.asarray(lon_deg, np.float64)
+    lat0, lon0, lat1, lon1 = bbox
+    along = (lon >= lon0) & (lon <= lon1) if lon0 <= lon1 else (lon >= lon0) | (lon <= lon1)
+    return (lat >= lat0) & (lat <= lat1) & along
 
 
 def destination(lat: ArrayLike, lon: ArrayLike, bearing_deg: ArrayLike, distance_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -145,7 +165,8 @@ class LocalFrame:
         east = np.mod(lon, 360.0)  # the same longitudes in [0, 360)
         if east.max() - east.min() < lon.max() - lon.min():
             lon0 = float(wrap_deg((east.min() + east.max()) / 2, decimals=None))
-        return cls(float((lat.min() + lat.max()) / 2), float(lon0))
+        # a frame's origin must lie off the poles: points around one (or at it) centre just beside it
+        return cls(float(np.clip((lat.min() + lat.max()) / 2, -89.9999, 89.9999)), float(lon0))
 
     def to_xy(self, lat_deg: ArrayLike, lon_deg: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Project WGS84 degrees to frame metres; returns ``(x, y)``."""

@@ -57,19 +57,21 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True)
         t0 = time.perf_counter()
         panoramas = open_source(source)
+        read_box = None if bbox is None else parse_bbox(bbox)
         with console.status(f"reading {osm}"):
-            network = RoadNetwork.from_file(osm, buildings=False, bbox=None if bbox is None else parse_bbox(bbox))
+            network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box)
         positions = getattr(panoramas, "positions", None)  # a local folder knows them before any image is read
         if bbox is None and callable(positions) and len(panoramas):
             lat, lon = positions()
             if frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:  # a city's panoramas in a country's map
-                box = bbox_around(lat, lon, TILE_MARGIN_M)
+                read_box = bbox_around(lat, lon, TILE_MARGIN_M)
                 console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its "
-                              f"roads near them (--bbox {box[0]:.4f},{box[1]:.4f},{box[2]:.4f},{box[3]:.4f})",
-                              soft_wrap=True)
+                              "roads near them (--bbox " + ",".join(f"{v:.4f}" for v in read_box) + ")", soft_wrap=True)
                 with console.status(f"reading {osm} around the panoramas"):
-                    network = RoadNetwork.from_file(osm, buildings=False, bbox=box)
+                    network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box)
         provenance = {"source": source, "osm": str(osm)}
+        if read_box is not None:  # the box picks the network (and its frame): a resume with another is refused
+            provenance["bbox"] = [round(v, 7) for v in read_box]
         if hasattr(panoramas, "describe"):  # the renderer: its config and map (not run-dependent scene timings)
             provenance["renderer"] = {k: v for k, v in panoramas.describe().items() if k != "scene"}
         with Progress(TextColumn("[bold]building"), BarColumn(), MofNCompleteColumn(), TextColumn("panoramas"),

@@ -7,7 +7,10 @@ too long away from its central meridian (``LocalFrame.scale_factor``: 0.06 % at 
 network when a frame centred on all the views holds them within :data:`TILE_SCALE_ERROR`, else one
 per 1 x 1 degree cell of views. Each network holds every way whose bounding box overlaps its
 views' box grown by :data:`TILE_MARGIN_M`: 20 times the farthest the labels look along a road
-(``intersection_search_m``, 100 m), so no label sees the cut.
+(``intersection_search_m``, 100 m), so no label sees the cut. Each network's frame is centred on
+its views. With ``diagnostics``, the walk to the next junction (``junction_walk_m``) and to a dead end
+(``dead_end_ahead_m``) are those of the cut network beyond about 2 km: a junction whose other roads
+all lie outside the margin reads as a plain bend there. The labels use neither beyond 100 m.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import pandas as pd
 from afford._errors import InputError
 from afford.geo import LocalFrame, bbox_around
 from afford.label.labeller import (
+    STATUS_NO_ROAD,
     LabelConfig,
     _empty_result,
     _Reasons,
@@ -101,7 +105,8 @@ def label_views_in_map(
             if progress is not None:
                 progress(len(rows))
             continue
-        network = RoadNetwork.from_osm(near, road_config)
+        # the frame centred on the views, not on the roads: one long road reaching 350 km away would move it
+        network = RoadNetwork.from_osm(near, road_config, frame=LocalFrame.around(sub["lat"], sub["lon"]))
         for start in range(0, len(rows), CHUNK_VIEWS):
             chunk = {key: col[start:start + CHUNK_VIEWS] for key, col in sub.items()}
             parts.append(label_views(network, chunk, config, diagnostics=diagnostics))
@@ -119,6 +124,7 @@ def label_views_in_map(
 
 def _no_road(view_id: np.ndarray, diagnostics: bool) -> pd.DataFrame:
     out = _empty_result(len(view_id), view_id, diagnostics)
+    out["status"] = np.full(len(view_id), STATUS_NO_ROAD)  # a str array, as label_views makes it (not object)
     reasons = _Reasons(len(view_id))
     reasons.add(np.arange(len(view_id)), np.ones(len(view_id), dtype=bool), "no_road")
     out["reasons"] = reasons.strings()

@@ -7,7 +7,8 @@ ways with a ``building`` tag (footprints, for the renderer). A way's nodes that
 lie outside a clipped extract are dropped; where that leaves a gap inside a road,
 the road is split there into pieces that keep its id (never joined across the
 gap by a straight line); a way or piece left with fewer than two nodes is
-dropped too. A way id given twice is read once (the first).
+dropped too. A way id given twice is read once (the first; with ``highways`` or ``bbox``, the first
+copy they keep: libosmium's filter drops the others unseen).
 """
 
 from __future__ import annotations
@@ -86,8 +87,13 @@ class OsmWays:
 
 
 def _overlaps(bounds: np.ndarray, bbox: tuple[float, float, float, float]) -> np.ndarray:
+    """Whether each ``(lat_min, lon_min, lat_max, lon_max)`` row overlaps ``bbox`` (``lon_min > lon_max``: across 180)."""
     lat0, lon0, lat1, lon1 = bbox
-    return (bounds[:, 0] <= lat1) & (bounds[:, 2] >= lat0) & (bounds[:, 1] <= lon1) & (bounds[:, 3] >= lon0)
+    if lon0 <= lon1:
+        along = (bounds[:, 1] <= lon1) & (bounds[:, 3] >= lon0)
+    else:  # [lon0, 180] or [-180, lon1]
+        along = (bounds[:, 3] >= lon0) | (bounds[:, 1] <= lon1)
+    return (bounds[:, 0] <= lat1) & (bounds[:, 2] >= lat0) & along
 
 
 @dataclass(frozen=True)
@@ -172,8 +178,12 @@ class _Wanted:
         if not lats:
             return False
         lons = [n[2] for n in nodes if n is not None]
-        lat0, lon0, lat1, lon1 = self.bbox
-        return min(lats) <= lat1 and max(lats) >= lat0 and min(lons) <= lon1 and max(lons) >= lon0
+        lat0, lon0, lat1, lon1 = self.bbox  # the scalar form of _overlaps (numpy per way would cost more than this)
+        if min(lats) > lat1 or max(lats) < lat0:
+            return False
+        if lon0 <= lon1:
+            return min(lons) <= lon1 and max(lons) >= lon0
+        return max(lons) >= lon0 or min(lons) <= lon1
 
     def kind(self, tags: dict[str, str], closed: bool) -> str | None:
         if "highway" in tags:
@@ -199,7 +209,8 @@ def read_osm(path: str | Path, *, highways: Collection[str] | None = None, build
         Read building footprints (only the renderer draws them; labelling does not need them).
     bbox
         ``(lat_min, lon_min, lat_max, lon_max)``: keep only the ways whose bounding box overlaps it
-        (each whole, never cut at the edge; a way crossing the box between two nodes outside is kept). Reading a city's roads from a country extract keeps the city's in
+        (each whole, never cut at the edge; a way crossing the box between two nodes outside is kept).
+        ``lon_min > lon_max`` is a box across the antimeridian (:func:`afford.geo.bbox_around` makes one). Reading a city's roads from a country extract keeps the city's in
         memory only (libosmium still indexes every node's position while it reads).
 
     Raises
@@ -218,7 +229,7 @@ def read_osm(path: str | Path, *, highways: Collection[str] | None = None, build
     name = path.name.lower()
     if bbox is not None:
         lat0, lon0, lat1, lon1 = (float(v) for v in bbox)
-        if not (-90 <= lat0 <= lat1 <= 90 and -180 <= lon0 <= lon1 <= 180):
+        if not (-90 <= lat0 <= lat1 <= 90 and -180 <= lon0 <= 180 and -180 <= lon1 <= 180):  # lon0 > lon1: across 180
             raise InputError(f"bbox {bbox!r} is not (lat_min, lon_min, lat_max, lon_max) in range")
         bbox = (lat0, lon0, lat1, lon1)
     wanted = _Wanted(None if highways is None else frozenset(highways), buildings, bbox)
@@ -242,6 +253,8 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
     waiting: list[tuple[str, int, dict[str, str], list[int]]] = []
     # Tags cross into Python slowly (about 20 us a way): unwanted ways are dropped before that, by
     # libosmium where a filter can say it (TagFilter takes key=value pairs only, so not "building=*").
+    if wanted.highways is not None and not wanted.highways and not wanted.buildings:
+        return OsmData(roads=_WayCollector(split_gaps=True).freeze(), buildings=_WayCollector().freeze(), path=path)
     if wanted.highways is not None and not wanted.buildings:
         keep = osmium.filter.TagFilter(*[("highway", h) for h in sorted(wanted.highways)])
     else:
