@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
         from afford._errors import InputError
         from afford.cli._summary import print_label_summary
         from afford.dataset.builder import BuildConfig, build_dataset, open_source
-        from afford.geo import bbox_around
+        from afford.geo import LocalFrame, bbox_around
         from afford.imagery.crop import CropConfig
         from afford.label import summarize
         from afford.label.labeller import MAX_SCALE_ERROR, frame_scale_error
@@ -58,20 +58,25 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         panoramas = open_source(source)
         read_box = None if bbox is None else parse_bbox(bbox)
-        with console.status(f"reading {osm}"):
-            network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box)
         positions = getattr(panoramas, "positions", None)  # a local folder knows them before any image is read
-        if bbox is None and callable(positions) and len(panoramas):
-            lat, lon = positions()
-            if frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:  # a city's panoramas in a country's map
-                read_box = bbox_around(lat, lon, TILE_MARGIN_M)
-                console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its "
-                              "roads near them (--bbox " + ",".join(f"{v:.4f}" for v in read_box) + ")", soft_wrap=True)
-                with console.status(f"reading {osm} around the panoramas"):
-                    network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box)
+        lat, lon = positions() if callable(positions) and len(panoramas) else (None, None)
+        # with a box, the frame is centred on the panoramas where they are known: one long road reaching
+        # into the box would otherwise move it hundreds of km away
+        frame = LocalFrame.around(lat, lon) if read_box is not None and lat is not None else None
+        with console.status(f"reading {osm}"):
+            network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=frame)
+        boxed = None if read_box is None else [round(v, 7) for v in read_box]
+        if read_box is None and lat is not None and frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:
+            # a city's panoramas in a country's map: read the roads around them, in a frame centred on them
+            read_box = bbox_around(lat, lon, TILE_MARGIN_M)
+            boxed = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # resumes as they grow
+            console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its roads "
+                          f"within {TILE_MARGIN_M:,.0f} m of them", soft_wrap=True)
+            with console.status(f"reading {osm} around the panoramas"):
+                network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=LocalFrame.around(lat, lon))
         provenance = {"source": source, "osm": str(osm)}
-        if read_box is not None:  # the box picks the network (and its frame): a resume with another is refused
-            provenance["bbox"] = [round(v, 7) for v in read_box]
+        if boxed is not None:  # the box picks the network (and its frame): a resume with another is refused
+            provenance["bbox"] = boxed
         if hasattr(panoramas, "describe"):  # the renderer: its config and map (not run-dependent scene timings)
             provenance["renderer"] = {k: v for k, v in panoramas.describe().items() if k != "scene"}
         with Progress(TextColumn("[bold]building"), BarColumn(), MofNCompleteColumn(), TextColumn("panoramas"),

@@ -54,12 +54,21 @@ class OsmWays:
         return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
 
     def bounds(self) -> np.ndarray:
-        """``(n, 4)`` bounding box of each way: ``lat_min, lon_min, lat_max, lon_max``."""
+        """``(n, 4)`` bounding box of each way: ``lat_min, lon_min, lat_max, lon_max``.
+
+        A way across the antimeridian (nodes at 179.9 and -179.9) gets the narrow box across it,
+        ``lon_min > lon_max``, not the 359.8 degrees between.
+        """
         if len(self) == 0:
             return np.zeros((0, 4))
         starts = self.offsets[:-1]  # every way has >= 2 nodes
-        return np.column_stack([np.minimum.reduceat(self.lat, starts), np.minimum.reduceat(self.lon, starts),
-                                np.maximum.reduceat(self.lat, starts), np.maximum.reduceat(self.lon, starts)])
+        west, east = np.minimum.reduceat(self.lon, starts), np.maximum.reduceat(self.lon, starts)
+        shifted = np.mod(self.lon, 360.0)
+        s_west, s_east = np.minimum.reduceat(shifted, starts), np.maximum.reduceat(shifted, starts)
+        across = s_east - s_west < east - west
+        west = np.where(across, (s_west + 180.0) % 360.0 - 180.0, west)
+        east = np.where(across, (s_east + 180.0) % 360.0 - 180.0, east)
+        return np.column_stack([np.minimum.reduceat(self.lat, starts), west, np.maximum.reduceat(self.lat, starts), east])
 
     def touching(self, bbox: tuple[float, float, float, float], bounds: np.ndarray | None = None) -> np.ndarray:
         """Boolean mask of the ways whose bounding box overlaps ``(lat_min, lon_min, lat_max, lon_max)``.
@@ -86,13 +95,25 @@ class OsmWays:
         )
 
 
+def _lon_within_1(x: float, west: float, east: float) -> bool:
+    """:func:`_lon_within` for one longitude."""
+    return west <= x <= east if west <= east else (x >= west or x <= east)
+
+
+def _lon_within(x, west, east):
+    """Whether longitude ``x`` lies in the arc from ``west`` eastward to ``east`` (``west > east``: across 180)."""
+    return np.where(west <= east, (x >= west) & (x <= east), (x >= west) | (x <= east))
+
+
 def _overlaps(bounds: np.ndarray, bbox: tuple[float, float, float, float]) -> np.ndarray:
-    """Whether each ``(lat_min, lon_min, lat_max, lon_max)`` row overlaps ``bbox`` (``lon_min > lon_max``: across 180)."""
+    """Whether each ``(lat_min, lon_min, lat_max, lon_max)`` row overlaps ``bbox``, on the circle of longitudes.
+
+    Either may cross the antimeridian (``lon_min > lon_max``). Two arcs overlap where one holds the
+    other's western end.
+    """
     lat0, lon0, lat1, lon1 = bbox
-    if lon0 <= lon1:
-        along = (bounds[:, 1] <= lon1) & (bounds[:, 3] >= lon0)
-    else:  # [lon0, 180] or [-180, lon1]
-        along = (bounds[:, 3] >= lon0) | (bounds[:, 1] <= lon1)
+    w, e = bounds[:, 1], bounds[:, 3]
+    along = _lon_within(lon0, w, e) | _lon_within(w, lon0, lon1)
     return (bounds[:, 0] <= lat1) & (bounds[:, 2] >= lat0) & along
 
 
@@ -181,9 +202,12 @@ class _Wanted:
         lat0, lon0, lat1, lon1 = self.bbox  # the scalar form of _overlaps (numpy per way would cost more than this)
         if min(lats) > lat1 or max(lats) < lat0:
             return False
-        if lon0 <= lon1:
-            return min(lons) <= lon1 and max(lons) >= lon0
-        return max(lons) >= lon0 or min(lons) <= lon1
+        w, e = min(lons), max(lons)
+        if e - w > 180.0:  # maybe across the antimeridian: the narrower arc, as OsmWays.bounds takes it
+            shifted = [lo % 360.0 for lo in lons]
+            if max(shifted) - min(shifted) < e - w:
+                w, e = (min(shifted) + 180.0) % 360.0 - 180.0, (max(shifted) + 180.0) % 360.0 - 180.0
+        return _lon_within_1(lon0, w, e) or _lon_within_1(w, lon0, lon1)
 
     def kind(self, tags: dict[str, str], closed: bool) -> str | None:
         if "highway" in tags:
