@@ -80,3 +80,22 @@ def view(view_id: str, east_m: float, north_m: float, heading_deg: float, travel
     lat, lon = latlon(east_m, north_m, origin)
     return {"view_id": view_id, "lat": lat, "lon": lon, "heading_deg": heading_deg,
             "travel_heading_deg": math.nan if travel_deg is None else travel_deg}
+
+
+def tee_junction(b: OsmBuilder) -> OsmBuilder:
+    """A T junction at the builder's origin: a two-lane road south-north (way 1) and one east with a bike lane (way 2)."""
+    b.node("s", 0, -100), b.node("j", 0, 0), b.node("n", 0, 100), b.node("e", 100, 0)
+    b.way(1, ["s", "j", "n"], highway="residential", lanes="2")
+    b.way(2, ["j", "e"], highway="residential", cycleway="lane")
+    return b
+
+
+def raw_osm(path: Path, nodes: dict[int, tuple[float, float]], ways: dict[int, list[int]]) -> Path:
+    """OSM XML of residential ways over nodes given by id and ``(lat, lon)``, exactly as written (no builder geometry)."""
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6">']
+    lines += [f'  <node id="{i}" version="1" lat="{la!r}" lon="{lo!r}"/>' for i, (la, lo) in nodes.items()]
+    for wid, refs in ways.items():
+        lines.append(f'  <way id="{wid}" version="1">' + "".join(f'<nd ref="{r}"/>' for r in refs)
+                     + '<tag k="highway" v="residential"/></way>')
+    path.write_text("\n".join([*lines, "</osm>"]) + "\n", encoding="utf-8")
+    return path

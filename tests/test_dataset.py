@@ -24,7 +24,7 @@ from afford.dataset.split import (
 )
 from afford.imagery.local import LocalFolderSource
 from afford.osm import RoadNetwork
-from osm_fixtures import OsmBuilder, latlon
+from osm_fixtures import OsmBuilder, latlon, tee_junction
 
 
 def _pano_image(seed: int, w: int = 256) -> np.ndarray:
@@ -52,9 +52,7 @@ def make_folder(root: Path, n: int = 10, *, extra_rows: list[str] | None = None)
 @pytest.fixture
 def world(tmp_path):
     b = OsmBuilder()
-    b.node("s", 0, -100), b.node("j", 0, 0), b.node("n", 0, 100), b.node("e", 100, 0)
-    b.way(1, ["s", "j", "n"], highway="residential", lanes="2")
-    b.way(2, ["j", "e"], highway="residential", cycleway="lane")
+    tee_junction(b)
     osm = b.write(tmp_path / "map.osm")
     folder = make_folder(tmp_path / "panos")
     return RoadNetwork.from_file(osm), folder, osm
@@ -224,9 +222,7 @@ def test_cli_build_split_show(world, tmp_path, capsys):
 def test_build_dataset_against_a_map_a_continent_wide(world, tmp_path, capsys):
     _, folder, osm = world
     b = OsmBuilder()  # the same T junction, and another one 2,170 km east: the frame centres between them
-    b.node("s", 0, -100), b.node("j", 0, 0), b.node("n", 0, 100), b.node("e", 100, 0)
-    b.way(1, ["s", "j", "n"], highway="residential", lanes="2")
-    b.way(2, ["j", "e"], highway="residential", cycleway="lane")
+    tee_junction(b)
     b.origin = (60.0, 45.0)
     b.node("s2", 0, -100), b.node("n2", 0, 100)
     b.way(3, ["s2", "n2"], highway="residential")

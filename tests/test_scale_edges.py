@@ -14,17 +14,7 @@ from afford.cli import main
 from afford.geo import bbox_around, geodesic_distance_m, in_bbox
 from afford.label import label_views, label_views_in_map
 from afford.osm import RoadConfig, RoadNetwork, read_osm
-from osm_fixtures import OsmBuilder, view
-
-
-def _raw_osm(path, nodes: dict[int, tuple[float, float]], ways: dict[int, list[int]]):
-    lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6">']
-    lines += [f'  <node id="{i}" version="1" lat="{la!r}" lon="{lo!r}"/>' for i, (la, lo) in nodes.items()]
-    for wid, refs in ways.items():
-        lines.append(f'  <way id="{wid}" version="1">' + "".join(f'<nd ref="{r}"/>' for r in refs)
-                     + '<tag k="highway" v="residential"/></way>')
-    path.write_text("\n".join([*lines, "</osm>"]) + "\n", encoding="utf-8")
-    return path
+from osm_fixtures import OsmBuilder, raw_osm, tee_junction, view
 
 
 def _inside(box, lat, lon) -> bool:
@@ -45,7 +35,7 @@ def test_bbox_around_near_the_antimeridian_holds_places_across_it():
 
 def test_label_views_in_map_sees_a_road_across_the_antimeridian(tmp_path):
     # way 12 runs north-south 3.3 m east of the view, on the far side of 180; way 10 is 55 m south of it
-    path = _raw_osm(tmp_path / "am.osm", {1: (0.0, 179.99), 2: (0.0, 180.0), 3: (0.001, -179.99998),
+    path = raw_osm(tmp_path / "am.osm", {1: (0.0, 179.99), 2: (0.0, 180.0), 3: (0.001, -179.99998),
                                           4: (-0.001, -179.99998)}, {10: [1, 2], 12: [3, 4]})
     views = pd.DataFrame([{"view_id": "v", "lat": 0.0005, "lon": 179.99999, "heading_deg": 0.0,
                            "travel_heading_deg": 0.0}])
@@ -56,7 +46,7 @@ def test_label_views_in_map_sees_a_road_across_the_antimeridian(tmp_path):
 
 def test_label_views_in_map_sees_a_road_past_the_pole(tmp_path):
     # way 10's nodes lie 11 m from the pole at 30 E and 150 E; it passes 5.6 m from a view 1 m from the pole
-    path = _raw_osm(tmp_path / "pole.osm", {1: (-89.9999, 30.0), 2: (-89.9999, 150.0), 3: (-89.99, 0.0),
+    path = raw_osm(tmp_path / "pole.osm", {1: (-89.9999, 30.0), 2: (-89.9999, 150.0), 3: (-89.99, 0.0),
                                             4: (-89.98, 0.0)}, {10: [1, 2], 11: [3, 4]})
     views = pd.DataFrame([{"view_id": "v", "lat": -89.99999, "lon": 0.0, "heading_deg": 0.0}])
     whole = label_views(RoadNetwork.from_file(path), views)
@@ -65,7 +55,7 @@ def test_label_views_in_map_sees_a_road_past_the_pole(tmp_path):
 
 
 def test_label_views_in_map_takes_a_view_exactly_at_the_pole(tmp_path):
-    path = _raw_osm(tmp_path / "pole.osm", {1: (-89.9999, 30.0), 2: (-89.9999, 150.0)}, {10: [1, 2]})
+    path = raw_osm(tmp_path / "pole.osm", {1: (-89.9999, 30.0), 2: (-89.9999, 150.0)}, {10: [1, 2]})
     views = pd.DataFrame([{"view_id": "p", "lat": -90.0, "lon": 0.0, "heading_deg": 0.0}])
     whole = label_views(RoadNetwork.from_file(path), views)  # label_views takes it
     pd.testing.assert_frame_equal(label_views_in_map(read_osm(path), views), whole)  # ValueError: frame origin
@@ -164,9 +154,7 @@ def test_build_dataset_records_its_bbox_so_a_resume_with_another_box_is_refused(
     from test_dataset import make_folder
 
     b = OsmBuilder()
-    b.node("s", 0, -100), b.node("j", 0, 0), b.node("n", 0, 100), b.node("e", 100, 0)
-    b.way(1, ["s", "j", "n"], highway="residential", lanes="2")
-    b.way(2, ["j", "e"], highway="residential", cycleway="lane")
+    tee_junction(b)
     osm = b.write(tmp_path / "map.osm")
     folder = make_folder(tmp_path / "panos")
     args = ["build-dataset", "--source", str(folder), "--yaw-offsets", "0,180", "--osm", str(osm)]

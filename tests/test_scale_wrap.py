@@ -12,17 +12,7 @@ from afford.geo import LocalFrame, bbox_around, in_bbox
 from afford.label import label_views, label_views_in_map
 from afford.osm import RoadNetwork, read_osm
 from afford.osm.reader import _overlaps, _Wanted
-from osm_fixtures import OsmBuilder, view
-
-
-def _raw_osm(path, nodes: dict[int, tuple[float, float]], ways: dict[int, list[int]]):
-    lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6">']
-    lines += [f'  <node id="{i}" version="1" lat="{la!r}" lon="{lo!r}"/>' for i, (la, lo) in nodes.items()]
-    for wid, refs in ways.items():
-        lines.append(f'  <way id="{wid}" version="1">' + "".join(f'<nd ref="{r}"/>' for r in refs)
-                     + '<tag k="highway" v="residential"/></way>')
-    path.write_text("\n".join([*lines, "</osm>"]) + "\n", encoding="utf-8")
-    return path
+from osm_fixtures import OsmBuilder, raw_osm, tee_junction, view
 
 
 def _random_boxes(rng, n):
@@ -59,7 +49,7 @@ def _random_map(rng, n_ways):
 def test_scalar_and_vectorized_box_checks_agree_on_random_ways_and_boxes(tmp_path):
     rng = np.random.default_rng(20261221)
     nodes, ways = _random_map(rng, 300)
-    path = _raw_osm(tmp_path / "r.osm", nodes, ways)
+    path = raw_osm(tmp_path / "r.osm", nodes, ways)
     whole = read_osm(path).roads
     bounds = whole.bounds()
     boxes = _random_boxes(rng, 200)
@@ -77,7 +67,7 @@ def test_scalar_and_vectorized_box_checks_agree_on_random_ways_and_boxes(tmp_pat
 # ------------------------------------------------------------------ a way that itself crosses the antimeridian
 def _across_180(tmp_path):
     # one road from 179.9 E to 179.9 W along the equator (22 km, across 180); the view is 1 m north of it, at 179.999 E
-    path = _raw_osm(tmp_path / "am.osm", {1: (0.0, 179.9), 2: (0.0, -179.9)}, {10: [1, 2]})
+    path = raw_osm(tmp_path / "am.osm", {1: (0.0, 179.9), 2: (0.0, -179.9)}, {10: [1, 2]})
     views = pd.DataFrame([{"view_id": "v", "lat": 0.00001, "lon": 179.999, "heading_deg": 90.0,
                            "travel_heading_deg": 90.0}])
     return path, views
@@ -145,7 +135,7 @@ def test_the_pole_clamp_changes_no_ordinary_frame():
 
 
 def test_views_round_the_north_pole_label_as_the_whole_map(tmp_path):
-    path = _raw_osm(tmp_path / "np.osm", {1: (89.9999, 0.0), 2: (89.9999, 90.0), 3: (89.9999, 180.0)}, {10: [1, 2, 3]})
+    path = raw_osm(tmp_path / "np.osm", {1: (89.9999, 0.0), 2: (89.9999, 90.0), 3: (89.9999, 180.0)}, {10: [1, 2, 3]})
     views = pd.DataFrame([{"view_id": "a", "lat": 89.99995, "lon": 45.0, "heading_deg": 0.0},
                           {"view_id": "b", "lat": 89.99995, "lon": -135.0, "heading_deg": 0.0}])
     whole = label_views(RoadNetwork.from_file(path), views)
@@ -155,9 +145,7 @@ def test_views_round_the_north_pole_label_as_the_whole_map(tmp_path):
 # ------------------------------------------------------------------ 4. build-dataset
 def _map_with_long_road(tmp_path, far_only: bool):
     b = OsmBuilder()
-    b.node("s", 0, -100), b.node("j", 0, 0), b.node("n", 0, 100), b.node("e", 100, 0)
-    b.way(1, ["s", "j", "n"], highway="residential", lanes="2")
-    b.way(2, ["j", "e"], highway="residential", cycleway="lane")
+    tee_junction(b)
     b.node("w0", 690_000 if far_only else 500, 0), b.node("w1", 700_000, 0)
     b.way(3, ["w0", "w1"], highway="trunk")  # far_only: 690-700 km east; else one 700 km road from beside the panoramas
     return b.write(tmp_path / "map.osm")
