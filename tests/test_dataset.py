@@ -23,7 +23,7 @@ from afford.dataset.split import (
     split_dataset_like,
 )
 from afford.imagery.local import LocalFolderSource
-from afford.osm import RoadNetwork
+from afford.osm import RoadNetwork, read_osm
 from osm_fixtures import OsmBuilder, latlon, tee_junction
 
 
@@ -245,6 +245,55 @@ def test_build_dataset_against_a_map_a_continent_wide(world, tmp_path, capsys):
     for d in ("auto", "boxed"):
         pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / d / "views.parquet")[label_cols], local)
     assert main([*args, "--osm", str(wide), "--bbox", "1,2,3", "--out", str(tmp_path / "bad")]) == 2
+
+
+def _two_region_folder(root: Path, origins) -> Path:
+    """A sidecar folder of 4 panoramas along a due-north road at each origin, car heading north."""
+    (root / "panos").mkdir(parents=True)
+    lines = ["pano_id,image,lat,lon,heading_deg,capture_date,links"]
+    for r, origin in enumerate(origins):
+        for i in range(4):
+            lat, lon = latlon(1.5, -40 + 12 * i, origin)
+            name = f"r{r}p{i}"
+            cv2.imwrite(str(root / "panos" / f"{name}.jpg"), cv2.cvtColor(_pano_image(4 * r + i), cv2.COLOR_RGB2BGR))
+            lines.append(f"{name},panos/{name}.jpg,{lat:.9f},{lon:.9f},0.0,2020-05,")
+    (root / "panoramas.csv").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_build_dataset_over_a_continent_labels_each_region_as_its_own_map(tmp_path, capsys):
+    west, east = (60.0, 5.95), (60.0, 45.0)  # 2,170 km apart: no frame holds both
+    b = OsmBuilder()
+    tee_junction(b)
+    b.origin = east
+    b.node("s2", 0, -100), b.node("j2", 0, 0), b.node("n2", 0, 100), b.node("e2", 100, 0)
+    b.way(11, ["s2", "j2", "n2"], highway="residential", lanes="3")
+    b.way(12, ["j2", "e2"], highway="residential", oneway="yes")
+    both = b.write(tmp_path / "both.osm")
+    args = ["build-dataset", "--yaw-offsets", "0,-30,30,180"]
+    assert main([*args, "--source", str(_two_region_folder(tmp_path / "panos", [west, east])), "--osm", str(both),
+                 "--out", str(tmp_path / "continent")]) == 0
+    assert "one network per 1-degree cell" in capsys.readouterr().err
+    got = pd.read_parquet(tmp_path / "continent" / "views.parquet")
+    assert json.loads((tmp_path / "continent" / "dataset.json").read_text())["provenance"]["networks"] == \
+        "one per 1-degree cell"
+    labels = ["status", "way_id", "heading_angle_deg", "drivable_heading", "intersection_ahead",
+              "distance_to_intersection_m", "num_lanes", "wrong_way", "bike_lane", "offset_m"]
+    for r, origin in enumerate([west, east]):
+        alone = _two_region_folder(tmp_path / f"alone{r}", [origin])
+        assert main([*args, "--source", str(alone), "--osm", str(both), "--bbox",
+                     ",".join(f"{v:.6f}" for v in (origin[0] - 0.01, origin[1] - 0.02, origin[0] + 0.01, origin[1] + 0.02)),
+                     "--out", str(tmp_path / f"own{r}")]) == 0
+        own = pd.read_parquet(tmp_path / f"own{r}" / "views.parquet").set_index("view_id")[labels]
+        mine = got.set_index("view_id").loc[own.index.str.replace("r0", f"r{r}", n=1)]  # alone, the region is r0
+        pd.testing.assert_frame_equal(mine[labels].set_axis(own.index), own, check_exact=False, atol=0.011)
+        assert (own["status"] == "ok").all()
+    assert set(got.loc[got["view_id"].str.startswith("r1"), "way_id"]) == {11}  # the east views on the east road
+    # the library takes the cell networks too
+    from afford.label import RegionalNetworks
+
+    regional = RegionalNetworks(read_osm(both))
+    assert regional.network_at(*east).summary()["ways"] == 2 and regional.network_at(10.0, 10.0) is None
 
 
 def test_split_buffer_separates_sides():

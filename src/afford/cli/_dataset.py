@@ -26,6 +26,7 @@ def register(app: typer.Typer) -> None:
         """Crop every panorama to perspective views, label them from OSM, and write DIR/images + DIR/views.parquet."""
         import time
 
+        import numpy as np
         from rich.console import Console
         from rich.progress import (
             BarColumn,
@@ -42,8 +43,8 @@ def register(app: typer.Typer) -> None:
         from afford.imagery.crop import CropConfig
         from afford.label import summarize
         from afford.label.labeller import MAX_SCALE_ERROR, frame_scale_error
-        from afford.label.regions import TILE_MARGIN_M
-        from afford.osm import RoadNetwork
+        from afford.label.regions import TILE_MARGIN_M, RegionalNetworks
+        from afford.osm import RoadConfig, RoadNetwork, read_osm
         from afford.osm.overpass import parse_bbox
 
         offsets = None
@@ -66,17 +67,29 @@ def register(app: typer.Typer) -> None:
         with console.status(f"reading {osm}"):
             network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=frame)
         boxed = None if read_box is None else [round(v, 7) for v in read_box]
+        regional = False
         if read_box is None and lat is not None and frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:
-            # a city's panoramas in a country's map: read the roads around them, in a frame centred on them
+            # a city's panoramas in a country's map: read the roads around them, in a frame centred on them;
+            # panoramas spread over a continent: one network per 1-degree cell
             read_box = bbox_around(lat, lon, TILE_MARGIN_M)
             boxed = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # resumes as they grow
+            around = LocalFrame.around(lat, lon)
+            regional = float(np.max(np.abs(around.scale_factor(lat, lon) - 1))) > MAX_SCALE_ERROR
             console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its roads "
-                          f"within {TILE_MARGIN_M:,.0f} m of them", soft_wrap=True)
+                          f"within {TILE_MARGIN_M:,.0f} m of them" + (", one network per 1-degree cell" if regional else ""),
+                          soft_wrap=True)
             with console.status(f"reading {osm} around the panoramas"):
-                network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=LocalFrame.around(lat, lon))
+                if regional:
+                    road = RoadConfig()
+                    network = RegionalNetworks(read_osm(osm, highways=road.drivable_highways, buildings=False,
+                                                        bbox=read_box), road)
+                else:
+                    network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=around)
         provenance = {"source": source, "osm": str(osm)}
         if boxed is not None:  # the box picks the network (and its frame): a resume with another is refused
             provenance["bbox"] = boxed
+        if regional:
+            provenance["networks"] = "one per 1-degree cell"
         if hasattr(panoramas, "describe"):  # the renderer: its config and map (not run-dependent scene timings)
             provenance["renderer"] = {k: v for k, v in panoramas.describe().items() if k != "scene"}
         with Progress(TextColumn("[bold]building"), BarColumn(), MofNCompleteColumn(), TextColumn("panoramas"),

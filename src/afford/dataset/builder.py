@@ -44,7 +44,7 @@ from afford.dataset.reader import read_parquet_file
 from afford.geo import grid_bearing_deg, wrap_deg
 from afford.imagery.base import Panorama, PanoramaSource, check_pano_id, is_blank_or_partial
 from afford.imagery.crop import CropConfig, Cropper, PanoTilt
-from afford.label import LabelConfig, label_views
+from afford.label import LabelConfig, RegionalNetworks, label_views
 from afford.label.labeller import check_frame_scale
 from afford.osm import RoadNetwork
 
@@ -175,7 +175,7 @@ def _toward_junction_deg(pano: Panorama, network: RoadNetwork, radius_m: float) 
 # ---------------------------------------------------------------------- the build
 def build_dataset(
     source: PanoramaSource,
-    network: RoadNetwork,
+    network: RoadNetwork | RegionalNetworks,
     out_dir: str | Path,
     config: BuildConfig = BuildConfig(),
     *,
@@ -189,7 +189,8 @@ def build_dataset(
     source
         Panoramas (Street View folder, Mapillary folder, local folder, renderer...).
     network
-        The road network the views are labelled against.
+        The road network the views are labelled against, or :class:`~afford.label.RegionalNetworks`
+        (one per 1-degree cell) for panoramas spread wider than one frame holds.
     out_dir
         Dataset folder; created. A folder built or half-built with the same
         config and provenance is resumed; with another one it is refused.
@@ -318,10 +319,13 @@ def _chunks(it: Iterator[Panorama], size: int) -> Iterator[list[Panorama]]:
 def _build_chunk(fresh, network, out, config, cropper, pool, source):
     """Crop/render and write the views of one chunk; return (view rows, skipped records)."""
     skipped: list[dict[str, str]] = []
-    # before any crop is written: a map whose frame stretches distances here is refused (label_views would, later)
-    check_frame_scale(network, np.array([p.lat for p in fresh]), np.array([p.lon for p in fresh]),
-                      np.array([p.pano_id for p in fresh], dtype=object))
-    jobs = [(p, yaw_offsets(p, network, config)) for p in fresh]
+    if isinstance(network, RegionalNetworks):  # each panorama's cell network (its frame holds the cell)
+        jobs = [(p, yaw_offsets(p, network.network_at(p.lat, p.lon), config)) for p in fresh]
+    else:
+        # before any crop is written: a map whose frame stretches distances here is refused (label_views would, later)
+        check_frame_scale(network, np.array([p.lat for p in fresh]), np.array([p.lon for p in fresh]),
+                          np.array([p.pano_id for p in fresh], dtype=object))
+        jobs = [(p, yaw_offsets(p, network, config)) for p in fresh]
     render = getattr(source, "render_views", None)
     results = list(pool.map(lambda job: _one_pano(job[0], job[1], out, config, cropper, render), jobs))
     rows: list[dict[str, Any]] = []
@@ -393,12 +397,15 @@ def _one_pano(pano: Panorama, offsets: np.ndarray, out: Path, config: BuildConfi
     return rows, None
 
 
-def _label_rows(rows: list[dict[str, Any]], network: RoadNetwork, config: BuildConfig) -> pd.DataFrame:
+def _label_rows(rows: list[dict[str, Any]], network: RoadNetwork | RegionalNetworks, config: BuildConfig) -> pd.DataFrame:
     columns = list(VIEW_COLUMNS) + [c for c in TRUE_POSE_COLUMNS if rows and c in rows[0]]
     views = pd.DataFrame(rows, columns=columns)
     if views.empty:
         return pd.DataFrame(columns=[*columns, *LABEL_COLUMNS])
-    labels = label_views(network, views, config.label)
+    if isinstance(network, RegionalNetworks):
+        labels = network.label(views, config.label)
+    else:
+        labels = label_views(network, views, config.label)
     table = pd.concat([views.reset_index(drop=True), labels.drop(columns="view_id").reset_index(drop=True)], axis=1)
     return table
 

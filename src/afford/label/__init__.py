@@ -2,7 +2,7 @@
 
 from afford.label.affordances import AFFORDANCES, BY_NAME, TASK_NAMES, Affordance, parse_tasks
 from afford.label.labeller import LABEL_COLUMNS, LabelConfig, label_views, summarize
-from afford.label.regions import label_views_in_map
+from afford.label.regions import RegionalNetworks, label_views_in_map
 
 __all__ = [
     "AFFORDANCES",
@@ -10,6 +10,7 @@ __all__ = [
     "LABEL_COLUMNS",
     "TASK_NAMES",
     "Affordance",
+    "RegionalNetworks",
     "LabelConfig",
     "label_views",
     "label_views_in_map",

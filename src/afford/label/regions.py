@@ -129,3 +129,63 @@ def _no_road(view_id: np.ndarray, diagnostics: bool) -> pd.DataFrame:
     reasons.add(np.arange(len(view_id)), np.ones(len(view_id), dtype=bool), "no_road")
     out["reasons"] = reasons.strings()
     return _to_frame(out, diagnostics)
+
+
+class RegionalNetworks:
+    """One network per 1 x 1 degree cell of a map, built when first asked: for panoramas spread wider
+    than one frame holds (``afford build-dataset`` over a continent).
+
+    Each cell's network holds the ways whose bounding box overlaps the cell grown by
+    :data:`TILE_MARGIN_M`, in a frame centred on the cell (at most ~60 km away: a scale error under
+    5e-5). :func:`afford.dataset.builder.build_dataset` takes one in place of a network.
+
+    Parameters
+    ----------
+    data
+        Ways read with :func:`afford.osm.read_osm` (with a ``bbox`` around the panoramas).
+    road_config
+        Which ways are drivable.
+    """
+
+    def __init__(self, data: OsmData, road_config: RoadConfig = RoadConfig()) -> None:
+        self.data = data
+        self.config = road_config
+        self._bounds = data.roads.bounds()
+        self._networks: dict[tuple[int, int], RoadNetwork | None] = {}
+
+    @staticmethod
+    def cell_of(lat_deg: float, lon_deg: float) -> tuple[int, int]:
+        """The ``(floor lat, floor lon)`` of the cell holding a position (a pole's is the cell below it)."""
+        return int(min(np.floor(lat_deg / TILE_DEG), 90 / TILE_DEG - 1)), int(min(np.floor(lon_deg / TILE_DEG), 180 / TILE_DEG - 1))
+
+    def network_at(self, lat_deg: float, lon_deg: float) -> RoadNetwork | None:
+        """The network of the cell holding ``(lat, lon)``; ``None`` where no drivable way reaches it."""
+        cell = self.cell_of(lat_deg, lon_deg)
+        if cell not in self._networks:
+            lat0, lon0 = cell[0] * TILE_DEG, cell[1] * TILE_DEG
+            box = bbox_around([lat0, lat0 + TILE_DEG], [lon0, lon0 + TILE_DEG], TILE_MARGIN_M)
+            near = OsmData(roads=self.data.roads.subset(self.data.roads.touching(box, self._bounds)),
+                           buildings=self.data.buildings.subset(np.zeros(len(self.data.buildings), dtype=bool)),
+                           path=self.data.path)
+            drivable = any(self.config.is_drivable(t) for t in near.roads.tags)
+            frame = LocalFrame(float(np.clip(lat0 + TILE_DEG / 2, -89.9999, 89.9999)), lon0 + TILE_DEG / 2)
+            self._networks[cell] = RoadNetwork.from_osm(near, self.config, frame=frame) if drivable else None
+        return self._networks[cell]
+
+    def label(self, views: pd.DataFrame, config: LabelConfig = LabelConfig()) -> pd.DataFrame:
+        """:func:`~afford.label.label_views` of each view against its cell's network, in input order."""
+        v = _view_arrays(views)
+        if len(v["lat"]) == 0:
+            return _no_road(v["view_id"], False)
+        cells = np.array([self.cell_of(a, b) for a, b in zip(v["lat"], v["lon"], strict=True)])
+        _, cell_of = np.unique(cells, axis=0, return_inverse=True)
+        cell_of = cell_of.reshape(-1)
+        order = np.argsort(cell_of, kind="stable")
+        groups = np.split(order, np.flatnonzero(np.diff(cell_of[order])) + 1)
+        parts = []
+        for rows in groups:
+            sub = {key: col[rows] for key, col in v.items()}
+            network = self.network_at(sub["lat"][0], sub["lon"][0])
+            parts.append(label_views(network, sub, config) if network is not None else _no_road(sub["view_id"], False))
+        out = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+        return out.iloc[np.argsort(np.concatenate(groups), kind="stable")].reset_index(drop=True)
