@@ -261,15 +261,23 @@ def _two_region_folder(root: Path, origins) -> Path:
     return root
 
 
-def test_build_dataset_over_a_continent_labels_each_region_as_its_own_map(tmp_path, capsys):
-    west, east = (60.0, 5.95), (60.0, 45.0)  # 2,170 km apart: no frame holds both
+WEST, EAST = (60.0, 5.95), (60.0, 45.0)  # 2,170 km apart: no frame holds both
+
+
+def _two_region_map(tmp_path: Path) -> Path:
+    """The T junction at WEST and another (3 lanes, one-way east arm) at EAST."""
     b = OsmBuilder()
     tee_junction(b)
-    b.origin = east
+    b.origin = EAST
     b.node("s2", 0, -100), b.node("j2", 0, 0), b.node("n2", 0, 100), b.node("e2", 100, 0)
     b.way(11, ["s2", "j2", "n2"], highway="residential", lanes="3")
     b.way(12, ["j2", "e2"], highway="residential", oneway="yes")
-    both = b.write(tmp_path / "both.osm")
+    return b.write(tmp_path / "both.osm")
+
+
+def test_build_dataset_over_a_continent_labels_each_region_as_its_own_map(tmp_path, capsys):
+    west, east = WEST, EAST
+    both = _two_region_map(tmp_path)
     args = ["build-dataset", "--yaw-offsets", "0,-30,30,180"]
     assert main([*args, "--source", str(_two_region_folder(tmp_path / "panos", [west, east])), "--osm", str(both),
                  "--out", str(tmp_path / "continent")]) == 0

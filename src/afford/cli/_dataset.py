@@ -61,30 +61,35 @@ def register(app: typer.Typer) -> None:
         read_box = None if bbox is None else parse_bbox(bbox)
         positions = getattr(panoramas, "positions", None)  # a local folder knows them before any image is read
         lat, lon = positions() if callable(positions) and len(panoramas) else (None, None)
-        # with a box, the frame is centred on the panoramas where they are known: one long road reaching
-        # into the box would otherwise move it hundreds of km away
-        frame = LocalFrame.around(lat, lon) if read_box is not None and lat is not None else None
-        with console.status(f"reading {osm}"):
-            network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=frame)
+        road = RoadConfig()
+        # panoramas spread wider than any frame holds (a continent): one network per 1-degree cell
+        regional = lat is not None and float(np.max(np.abs(LocalFrame.around(lat, lon).scale_factor(lat, lon) - 1))) \
+            > MAX_SCALE_ERROR
         boxed = None if read_box is None else [round(v, 7) for v in read_box]
-        regional = False
-        if read_box is None and lat is not None and frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:
-            # a city's panoramas in a country's map: read the roads around them, in a frame centred on them;
-            # panoramas spread over a continent: one network per 1-degree cell
-            read_box = bbox_around(lat, lon, TILE_MARGIN_M)
-            boxed = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # resumes as they grow
-            around = LocalFrame.around(lat, lon)
-            regional = float(np.max(np.abs(around.scale_factor(lat, lon) - 1))) > MAX_SCALE_ERROR
-            console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its roads "
-                          f"within {TILE_MARGIN_M:,.0f} m of them" + (", one network per 1-degree cell" if regional else ""),
+        if regional:
+            if read_box is None:
+                read_box = bbox_around(lat, lon, TILE_MARGIN_M)
+                boxed = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # resumes as they grow
+            console.print(f"{osm}: no one frame holds these panoramas; one network per 1-degree cell, of the "
+                          "roads " + ("in --bbox" if bbox is not None else f"within {TILE_MARGIN_M:,.0f} m of them"),
                           soft_wrap=True)
             with console.status(f"reading {osm} around the panoramas"):
-                if regional:
-                    road = RoadConfig()
-                    network = RegionalNetworks(read_osm(osm, highways=road.drivable_highways, buildings=False,
-                                                        bbox=read_box), road)
-                else:
-                    network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=around)
+                network = RegionalNetworks(read_osm(osm, highways=road.drivable_highways, buildings=False,
+                                                    bbox=read_box), road)
+        else:
+            # with a box, the frame is centred on the panoramas where they are known: one long road reaching
+            # into the box would otherwise move it hundreds of km away
+            frame = LocalFrame.around(lat, lon) if read_box is not None and lat is not None else None
+            with console.status(f"reading {osm}"):
+                network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=frame)
+            if read_box is None and lat is not None and frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:
+                # a city's panoramas in a country's map: read the roads around them, in a frame centred on them
+                read_box = bbox_around(lat, lon, TILE_MARGIN_M)
+                boxed = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # resumes as they grow
+                console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its "
+                              f"roads within {TILE_MARGIN_M:,.0f} m of them", soft_wrap=True)
+                with console.status(f"reading {osm} around the panoramas"):
+                    network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=LocalFrame.around(lat, lon))
         provenance = {"source": source, "osm": str(osm)}
         if boxed is not None:  # the box picks the network (and its frame): a resume with another is refused
             provenance["bbox"] = boxed

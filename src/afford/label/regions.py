@@ -15,6 +15,7 @@ all lie outside the margin reads as a plain bend there. The labels use neither b
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -147,11 +148,17 @@ class RegionalNetworks:
         Which ways are drivable.
     """
 
+    #: Networks kept at once (least recently used dropped first; one is rebuilt the same when asked again).
+    CACHED = 32
+
     def __init__(self, data: OsmData, road_config: RoadConfig = RoadConfig()) -> None:
+        if not any(road_config.is_drivable(t) for t in data.roads.tags):
+            raise InputError("no drivable roads in this map near the panoramas (highway classes: see RoadConfig)",
+                             path=data.path)
         self.data = data
         self.config = road_config
         self._bounds = data.roads.bounds()
-        self._networks: dict[tuple[int, int], RoadNetwork | None] = {}
+        self._networks: OrderedDict[tuple[int, int], RoadNetwork | None] = OrderedDict()
 
     @staticmethod
     def cell_of(lat_deg: float, lon_deg: float) -> tuple[int, int]:
@@ -161,7 +168,9 @@ class RegionalNetworks:
     def network_at(self, lat_deg: float, lon_deg: float) -> RoadNetwork | None:
         """The network of the cell holding ``(lat, lon)``; ``None`` where no drivable way reaches it."""
         cell = self.cell_of(lat_deg, lon_deg)
-        if cell not in self._networks:
+        if cell in self._networks:
+            self._networks.move_to_end(cell)
+        else:
             lat0, lon0 = cell[0] * TILE_DEG, cell[1] * TILE_DEG
             box = bbox_around([lat0, lat0 + TILE_DEG], [lon0, lon0 + TILE_DEG], TILE_MARGIN_M)
             near = OsmData(roads=self.data.roads.subset(self.data.roads.touching(box, self._bounds)),
@@ -170,6 +179,8 @@ class RegionalNetworks:
             drivable = any(self.config.is_drivable(t) for t in near.roads.tags)
             frame = LocalFrame(float(np.clip(lat0 + TILE_DEG / 2, -89.9999, 89.9999)), lon0 + TILE_DEG / 2)
             self._networks[cell] = RoadNetwork.from_osm(near, self.config, frame=frame) if drivable else None
+            if len(self._networks) > self.CACHED:
+                self._networks.popitem(last=False)
         return self._networks[cell]
 
     def label(self, views: pd.DataFrame, config: LabelConfig = LabelConfig()) -> pd.DataFrame:
