@@ -30,6 +30,7 @@ import argparse
 import importlib.util
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -141,7 +142,8 @@ import json, resource, sys, time
 import pyrosm
 pyrosm.OSM.clear_cache(sys.argv[1])  # its out-of-core engine keeps each read's result: time a cold read
 t = time.perf_counter(); edges = pyrosm.OSM(sys.argv[1]).get_network("driving"); t_read = time.perf_counter() - t
-print(json.dumps({"read_s": t_read, "rows": 0 if edges is None else len(edges),
+t = time.perf_counter(); pyrosm.OSM(sys.argv[1]).get_network("driving"); t_warm = time.perf_counter() - t  # from its cache
+print(json.dumps({"read_s": t_read, "warm_s": t_warm, "rows": 0 if edges is None else len(edges),
                   "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 
@@ -219,6 +221,51 @@ def distortion(work: Path) -> None:
               f"{tiled.equals(truth)} |")
 
 
+def country_labels(work: Path, copies: int, n_views: int = 100_000) -> None:
+    """``afford label`` on views spread over the whole ``copies``-copy map, against one whole-map network.
+
+    The views are sampled along every copy's roads. ``afford label`` runs as a user runs it (its wall
+    time and peak memory); the same views are then labelled with ``label_views`` on one network of the
+    whole map, whose frame ``label_views`` still allows, and the two are compared column by column.
+    """
+    import numpy as np
+    import pandas as pd
+
+    from afford.label import label_views
+    from afford.osm import RoadNetwork
+
+    pbf = work / f"country-{copies}.osm.pbf"
+    if not pbf.is_file():
+        make_country(copies, pbf)
+    whole = RoadNetwork.from_file(pbf, buildings=False)
+    pts = whole.sample_along(n_views, seed=0)
+    rng = np.random.default_rng(1)
+    views = pd.DataFrame({"view_id": np.arange(n_views).astype(str), "lat": pts["lat"], "lon": pts["lon"],
+                          "heading_deg": np.mod(pts["bearing_deg"] + rng.uniform(-60, 60, n_views), 360)})
+    views_csv, labels_out = work / f"views-{copies}.csv", work / f"labels-{copies}.parquet"
+    views.to_csv(views_csv, index=False)
+    t = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "afford", "label", "--osm", str(pbf), "--views", str(views_csv),
+                             "--out", str(labels_out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak memory, not the study's largest child
+    wall = time.perf_counter() - t
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise SystemExit(f"afford label failed on {pbf} (exit {os.waitstatus_to_exitcode(status)})")
+    peak_mb = usage.ru_maxrss / 1024
+    tiled = pd.read_parquet(labels_out)
+    one = label_views(whole, views)
+    _, stretch = whole.frame.worst_scale_error(views["lat"], views["lon"])
+    ratio = (one["distance_to_intersection_m"].astype(float) / tiled["distance_to_intersection_m"].astype(float))
+    print(f"\nafford label on {n_views:,} views over the {copies}-copy map: {wall:.1f} s, peak {peak_mb:,.0f} MB")
+    print(f"against one whole-map network (its frame stretches these views by up to {100 * stretch:.3f} %):\n")
+    print("| column | views that differ |")
+    print("|---|---|")
+    for col in ("intersection_ahead", "heading_angle_deg", "num_lanes", "status", "drivable_heading", "wrong_way",
+                "bike_lane", "distance_to_intersection_m"):
+        print(f"| `{col}` | {_differ_pct(one[col], tiled[col]):.3f} % |")
+    print(f"\ndistance to intersection, one network / tiled: median ratio {ratio[np.isfinite(ratio)].median():.5f}")
+
+
 def _differ_pct(a, b) -> float:
     """Percent of rows where two label columns differ (unknown equals unknown)."""
     a, b = a.astype(object).where(a.notna(), None), b.astype(object).where(b.notna(), None)
@@ -233,6 +280,8 @@ def main() -> int:
     ap.add_argument("--pyrosm-timeout-s", type=float, default=900.0)
     ap.add_argument("--skip-pyrosm", action="store_true")
     ap.add_argument("--skip-distortion", action="store_true")
+    ap.add_argument("--country-labels", action="store_true",
+                    help="also run afford label on 100,000 views over the largest map and compare (about 3 minutes)")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="afford-scale-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -267,6 +316,8 @@ def main() -> int:
                                               if isinstance(c, dict) else f"{c} | | | |"))
     if not args.skip_distortion:
         distortion(work)
+    if args.country_labels:
+        country_labels(work, max(int(c) for c in args.copies.split(",")))
     return 0
 
 

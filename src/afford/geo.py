@@ -108,10 +108,15 @@ def bbox_around(lat_deg: ArrayLike, lon_deg: ArrayLike, margin_m: float) -> tupl
 
 def in_bbox(lat_deg: ArrayLike, lon_deg: ArrayLike, bbox: tuple[float, float, float, float]) -> NDArray[np.bool_]:
     """Whether points lie in a box of :func:`bbox_around` (one with ``lon_min > lon_max`` crosses 180)."""
-    lat, lon = np.asarray(lat_deg, np.float64), np.asarray(lon_deg, np.float64)
+    lat = np.asarray(lat_deg, np.float64)
     lat0, lon0, lat1, lon1 = bbox
-    along = (lon >= lon0) & (lon <= lon1) if lon0 <= lon1 else (lon >= lon0) | (lon <= lon1)
-    return (lat >= lat0) & (lat <= lat1) & along
+    return (lat >= lat0) & (lat <= lat1) & lon_within(lon_deg, lon0, lon1)
+
+
+def lon_within(lon_deg: ArrayLike, west_deg: ArrayLike, east_deg: ArrayLike) -> NDArray[np.bool_]:
+    """Whether longitudes lie on the arc from ``west`` eastward to ``east`` (``west > east``: across 180)."""
+    x, w, e = np.asarray(lon_deg, np.float64), np.asarray(west_deg, np.float64), np.asarray(east_deg, np.float64)
+    return np.where(w <= e, (x >= w) & (x <= e), (x >= w) | (x <= e))
 
 
 def destination(lat: ArrayLike, lon: ArrayLike, bearing_deg: ArrayLike, distance_m: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -190,6 +195,22 @@ class LocalFrame:
             object.__setattr__(self, "_proj", pyproj.Proj(self._fwd.target_crs))
         factors = self._proj.get_factors(np.asarray(lon_deg, np.float64), np.asarray(lat_deg, np.float64))
         return np.asarray(factors.meridional_scale, np.float64)
+
+    def worst_scale_error(self, lat_deg: ArrayLike, lon_deg: ArrayLike, x_m: ArrayLike | None = None) -> tuple[int, float]:
+        """``(index, scale factor - 1)`` of the position where the frame stretches distances most.
+
+        The stretch grows with the distance from the central meridian, so only the 8 positions with
+        the largest ``|x|`` are asked (pyproj's factors cost about as much as labelling); ``x_m``
+        saves projecting positions whose ``x`` is known. ``(-1, 0.0)`` for no positions.
+        """
+        lat, lon = np.asarray(lat_deg, np.float64).reshape(-1), np.asarray(lon_deg, np.float64).reshape(-1)
+        if len(lat) == 0:
+            return -1, 0.0
+        x = self.to_xy(lat, lon)[0] if x_m is None else np.asarray(x_m, np.float64).reshape(-1)
+        far = np.argpartition(-np.abs(x), min(8, len(x)) - 1)[:8]
+        err = np.abs(self.scale_factor(lat[far], lon[far]) - 1)
+        worst = int(np.argmax(err))
+        return int(far[worst]), float(err[worst])
 
     def convergence_deg(self, x_m: ArrayLike, y_m: ArrayLike) -> FloatArray:
         """Grid bearing of true north at frame points (the meridian convergence), degrees.

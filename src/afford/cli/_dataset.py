@@ -26,7 +26,6 @@ def register(app: typer.Typer) -> None:
         """Crop every panorama to perspective views, label them from OSM, and write DIR/images + DIR/views.parquet."""
         import time
 
-        import numpy as np
         from rich.console import Console
         from rich.progress import (
             BarColumn,
@@ -42,7 +41,7 @@ def register(app: typer.Typer) -> None:
         from afford.geo import LocalFrame, bbox_around
         from afford.imagery.crop import CropConfig
         from afford.label import summarize
-        from afford.label.labeller import MAX_SCALE_ERROR, frame_scale_error
+        from afford.label.labeller import MAX_SCALE_ERROR
         from afford.label.regions import TILE_MARGIN_M, RegionalNetworks
         from afford.osm import RoadConfig, RoadNetwork, read_osm
         from afford.osm.overpass import parse_bbox
@@ -63,33 +62,29 @@ def register(app: typer.Typer) -> None:
         lat, lon = positions() if callable(positions) and len(panoramas) else (None, None)
         road = RoadConfig()
         # panoramas spread wider than any frame holds (a continent): one network per 1-degree cell
-        regional = lat is not None and float(np.max(np.abs(LocalFrame.around(lat, lon).scale_factor(lat, lon) - 1))) \
-            > MAX_SCALE_ERROR
+        regional = lat is not None and LocalFrame.around(lat, lon).worst_scale_error(lat, lon)[1] > MAX_SCALE_ERROR
         boxed = None if read_box is None else [round(v, 7) for v in read_box]
+        auto = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # recorded so: resumes as they grow
+        if regional and read_box is None:
+            read_box, boxed = bbox_around(lat, lon, TILE_MARGIN_M), auto
+        with console.status(f"reading {osm}"):
+            data = read_osm(osm, highways=road.drivable_highways, buildings=False, bbox=read_box)
         if regional:
-            if read_box is None:
-                read_box = bbox_around(lat, lon, TILE_MARGIN_M)
-                boxed = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # resumes as they grow
             console.print(f"{osm}: no one frame holds these panoramas; one network per 1-degree cell, of the "
                           "roads " + ("in --bbox" if bbox is not None else f"within {TILE_MARGIN_M:,.0f} m of them"),
                           soft_wrap=True)
-            with console.status(f"reading {osm} around the panoramas"):
-                network = RegionalNetworks(read_osm(osm, highways=road.drivable_highways, buildings=False,
-                                                    bbox=read_box), road)
+            network = RegionalNetworks(data, road)
         else:
             # with a box, the frame is centred on the panoramas where they are known: one long road reaching
             # into the box would otherwise move it hundreds of km away
             frame = LocalFrame.around(lat, lon) if read_box is not None and lat is not None else None
-            with console.status(f"reading {osm}"):
-                network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=frame)
-            if read_box is None and lat is not None and frame_scale_error(network, lat, lon) > MAX_SCALE_ERROR:
-                # a city's panoramas in a country's map: read the roads around them, in a frame centred on them
-                read_box = bbox_around(lat, lon, TILE_MARGIN_M)
-                boxed = f"auto: the roads within {TILE_MARGIN_M:,.0f} m of the panoramas"  # resumes as they grow
-                console.print(f"{osm}: one frame cannot hold this map where the panoramas are; reading only its "
+            network = RoadNetwork.from_osm(data, road, frame=frame)
+            if read_box is None and lat is not None and network.frame.worst_scale_error(lat, lon)[1] > MAX_SCALE_ERROR:
+                # a city's panoramas in a country's map: the roads around them, in a frame centred on them
+                read_box, boxed = bbox_around(lat, lon, TILE_MARGIN_M), auto
+                console.print(f"{osm}: one frame cannot hold this map where the panoramas are; using only its "
                               f"roads within {TILE_MARGIN_M:,.0f} m of them", soft_wrap=True)
-                with console.status(f"reading {osm} around the panoramas"):
-                    network = RoadNetwork.from_file(osm, buildings=False, bbox=read_box, frame=LocalFrame.around(lat, lon))
+                network = RoadNetwork.from_osm(data.roads_within(read_box), road, frame=LocalFrame.around(lat, lon))
         provenance = {"source": source, "osm": str(osm)}
         if boxed is not None:  # the box picks the network (and its frame): a resume with another is refused
             provenance["bbox"] = boxed

@@ -39,7 +39,6 @@ def fetch(
 @osm_app.command("info")
 def info(osm: Path = typer.Argument(..., help="Map file (.osm, .osm.pbf, Overpass .json...).")) -> None:
     """Print a map's drivable network: ways, edges, junctions, dead ends, kilometres of road."""
-    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
@@ -54,13 +53,13 @@ def info(osm: Path = typer.Argument(..., help="Map file (.osm, .osm.pbf, Overpas
     for key, value in net.summary().items():
         table.add_row(key, f"{value:,.1f}" if isinstance(value, float) else f"{value:,}")
     # how far one frame holds this map: its scale error grows away from the central meridian (docs/scale.md)
-    edge = int(np.argmax(np.abs(net.node_xy[:, 0])))
-    k = float(net.frame.scale_factor(*net.frame.to_latlon(net.node_xy[edge, 0], net.node_xy[edge, 1])))
+    lat, lon = net.frame.to_latlon(net.node_xy[:, 0], net.node_xy[:, 1])
+    _, stretch = net.frame.worst_scale_error(lat, lon, net.node_xy[:, 0])
     table.add_row("frame centre (lat, lon)", f"{net.frame.lat0_deg:.4f}, {net.frame.lon0_deg:.4f}")
-    table.add_row("distance stretch at the widest node, %", f"{100 * (k - 1):.4f}")
+    table.add_row("distance stretch at the widest node, %", f"{100 * stretch:.4f}")
     Console().print(table)
-    if k - 1 > MAX_SCALE_ERROR:
-        Console().print(f"[yellow]one frame stretches this map's distances by up to {100 * (k - 1):.2f} %: label_views "
+    if stretch > MAX_SCALE_ERROR:
+        Console().print(f"[yellow]one frame stretches this map's distances by up to {100 * stretch:.2f} %: label_views "
                         f"refuses views beyond {100 * MAX_SCALE_ERROR:g} %; afford label reads the roads around its "
                         "views, build-dataset takes --bbox (docs/scale.md)[/yellow]")
 

@@ -196,16 +196,6 @@ def label_views(
 
 
 # ---------------------------------------------------------------------- steps
-def frame_scale_error(network: RoadNetwork, lat_deg: np.ndarray, lon_deg: np.ndarray) -> float:
-    """The largest ``scale factor - 1`` of the network's frame at these positions (0 for none)."""
-    lat, lon = np.asarray(lat_deg, np.float64).reshape(-1), np.asarray(lon_deg, np.float64).reshape(-1)
-    if len(lat) == 0:
-        return 0.0
-    x, _ = network.frame.to_xy(lat, lon)
-    far = np.argpartition(-np.abs(x), min(8, len(x)) - 1)[:8]
-    return float(np.max(np.abs(network.frame.scale_factor(lat[far], lon[far]) - 1)))
-
-
 def check_frame_scale(network: RoadNetwork, lat_deg: np.ndarray, lon_deg: np.ndarray, ids: np.ndarray) -> None:
     """Raise :class:`InputError` where the network's frame reads distances at a position (``ids`` names
     them) more than :data:`MAX_SCALE_ERROR` long; :func:`label_views` calls it on its views."""
@@ -215,22 +205,13 @@ def check_frame_scale(network: RoadNetwork, lat_deg: np.ndarray, lon_deg: np.nda
 
 
 def _check_scale(network: RoadNetwork, v: dict[str, np.ndarray], x: np.ndarray) -> None:
-    """:func:`check_frame_scale` for views whose frame ``x`` is known.
-
-    The error grows with the distance from the central meridian (``x``), so only the views farthest
-    out are asked (pyproj's factors cost about as much as labelling).
-    """
-    if len(x) == 0:
-        return
-    far = np.argpartition(-np.abs(x), min(8, len(x)) - 1)[:8]
-    k = network.frame.scale_factor(v["lat"][far], v["lon"][far])
-    worst = int(np.argmax(np.abs(k - 1)))
-    if abs(k[worst] - 1) > MAX_SCALE_ERROR:
-        i = int(far[worst])
+    """:func:`check_frame_scale` for views whose frame ``x`` is known."""
+    i, err = network.frame.worst_scale_error(v["lat"], v["lon"], x)
+    if err > MAX_SCALE_ERROR:
         raise InputError(
             f"view {v['view_id'][i]!r} lies {abs(x[i]) / 1000:,.0f} km east or west of the centre of the map's frame "
             f"({network.frame.lat0_deg:.3f}, {network.frame.lon0_deg:.3f}), where the frame reads distances "
-            f"{100 * (k[worst] - 1):.2f} % long (limit {100 * MAX_SCALE_ERROR:g} %): label with "
+            f"{100 * err:.2f} % long (limit {100 * MAX_SCALE_ERROR:g} %): label with "
             "label_views_in_map (afford label does), or read only the map around the views "
             "(RoadNetwork.from_file(..., bbox=...), afford build-dataset --bbox)",
             path=network.source,

@@ -89,18 +89,14 @@ def label_views_in_map(
     frame = LocalFrame.around(v["lat"], v["lon"])
     k = frame.scale_factor(v["lat"], v["lon"])
     if np.abs(k - 1).max() > TILE_SCALE_ERROR:
-        cells = np.column_stack([np.floor(v["lat"] / TILE_DEG), np.floor(v["lon"] / TILE_DEG)])
-        _, cell_of = np.unique(cells, axis=0, return_inverse=True)
-        order = np.argsort(cell_of.reshape(-1), kind="stable")
-        groups = np.split(order, np.flatnonzero(np.diff(cell_of.reshape(-1)[order])) + 1)
+        groups = _cell_groups(v["lat"], v["lon"])
     parts: list[pd.DataFrame] = []
     built = 0
     bounds = data.roads.bounds()  # once: each tile then costs one pass over the ways, not their nodes
     for rows in groups:
         sub = {key: col[rows] for key, col in v.items()}
         box = bbox_around(sub["lat"], sub["lon"], TILE_MARGIN_M)
-        near = OsmData(roads=data.roads.subset(data.roads.touching(box, bounds)),
-                       buildings=data.buildings.subset(np.zeros(len(data.buildings), dtype=bool)), path=data.path)
+        near = data.roads_within(box, bounds)
         if not any(road_config.is_drivable(t) for t in near.roads.tags):
             parts.append(_no_road(sub["view_id"], diagnostics))
             if progress is not None:
@@ -117,8 +113,28 @@ def label_views_in_map(
     if not built:
         raise InputError(f"no drivable roads within {TILE_MARGIN_M:,.0f} m of any view "
                          "(highway classes: see RoadConfig)", path=data.path)
+    return _in_input_order(parts, groups)
+
+
+def _cells(lat_deg: np.ndarray, lon_deg: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` ``(floor lat, floor lon)`` cell of each position (a pole's or 180's is the cell before it)."""
+    lat = np.minimum(np.floor(np.asarray(lat_deg, np.float64) / TILE_DEG), 90 / TILE_DEG - 1)
+    lon = np.minimum(np.floor(np.asarray(lon_deg, np.float64) / TILE_DEG), 180 / TILE_DEG - 1)
+    return np.column_stack([lat, lon]).astype(np.int64)
+
+
+def _cell_groups(lat_deg: np.ndarray, lon_deg: np.ndarray) -> list[np.ndarray]:
+    """Row indices of the positions in each cell, cells in sorted order."""
+    _, cell_of = np.unique(_cells(lat_deg, lon_deg), axis=0, return_inverse=True)
+    cell_of = cell_of.reshape(-1)
+    order = np.argsort(cell_of, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(cell_of[order])) + 1)
+
+
+def _in_input_order(parts: list[pd.DataFrame], groups: list[np.ndarray]) -> pd.DataFrame:
+    """The label frames of ``groups`` (each group's rows in order; chunks allowed) as one frame in input order."""
     out = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
-    if len(groups) > 1:  # back to input order
+    if len(groups) > 1:
         out = out.iloc[np.argsort(np.concatenate(groups), kind="stable")].reset_index(drop=True)
     return out
 
@@ -163,7 +179,8 @@ class RegionalNetworks:
     @staticmethod
     def cell_of(lat_deg: float, lon_deg: float) -> tuple[int, int]:
         """The ``(floor lat, floor lon)`` of the cell holding a position (a pole's is the cell below it)."""
-        return int(min(np.floor(lat_deg / TILE_DEG), 90 / TILE_DEG - 1)), int(min(np.floor(lon_deg / TILE_DEG), 180 / TILE_DEG - 1))
+        lat, lon = _cells(np.atleast_1d(lat_deg), np.atleast_1d(lon_deg))[0]
+        return int(lat), int(lon)
 
     def network_at(self, lat_deg: float, lon_deg: float) -> RoadNetwork | None:
         """The network of the cell holding ``(lat, lon)``; ``None`` where no drivable way reaches it."""
@@ -173,9 +190,7 @@ class RegionalNetworks:
         else:
             lat0, lon0 = cell[0] * TILE_DEG, cell[1] * TILE_DEG
             box = bbox_around([lat0, lat0 + TILE_DEG], [lon0, lon0 + TILE_DEG], TILE_MARGIN_M)
-            near = OsmData(roads=self.data.roads.subset(self.data.roads.touching(box, self._bounds)),
-                           buildings=self.data.buildings.subset(np.zeros(len(self.data.buildings), dtype=bool)),
-                           path=self.data.path)
+            near = self.data.roads_within(box, self._bounds)
             drivable = any(self.config.is_drivable(t) for t in near.roads.tags)
             frame = LocalFrame(float(np.clip(lat0 + TILE_DEG / 2, -89.9999, 89.9999)), lon0 + TILE_DEG / 2)
             self._networks[cell] = RoadNetwork.from_osm(near, self.config, frame=frame) if drivable else None
@@ -188,15 +203,10 @@ class RegionalNetworks:
         v = _view_arrays(views)
         if len(v["lat"]) == 0:
             return _no_road(v["view_id"], False)
-        cells = np.array([self.cell_of(a, b) for a, b in zip(v["lat"], v["lon"], strict=True)])
-        _, cell_of = np.unique(cells, axis=0, return_inverse=True)
-        cell_of = cell_of.reshape(-1)
-        order = np.argsort(cell_of, kind="stable")
-        groups = np.split(order, np.flatnonzero(np.diff(cell_of[order])) + 1)
+        groups = _cell_groups(v["lat"], v["lon"])
         parts = []
         for rows in groups:
             sub = {key: col[rows] for key, col in v.items()}
             network = self.network_at(sub["lat"][0], sub["lon"][0])
             parts.append(label_views(network, sub, config) if network is not None else _no_road(sub["view_id"], False))
-        out = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
-        return out.iloc[np.argsort(np.concatenate(groups), kind="stable")].reset_index(drop=True)
+        return _in_input_order(parts, groups)

@@ -24,6 +24,7 @@ from sys import intern
 import numpy as np
 
 from afford._errors import DataNotFoundError, InputError
+from afford.geo import lon_within
 
 OSMIUM_SUFFIXES = (".osm", ".osm.bz2", ".osm.gz", ".osm.pbf", ".pbf", ".xml", ".osm.xml")
 JSON_SUFFIXES = (".json", ".json.gz")
@@ -96,13 +97,8 @@ class OsmWays:
 
 
 def _lon_within_1(x: float, west: float, east: float) -> bool:
-    """:func:`_lon_within` for one longitude."""
+    """:func:`afford.geo.lon_within` for one longitude, without numpy (it runs once a way while reading)."""
     return west <= x <= east if west <= east else (x >= west or x <= east)
-
-
-def _lon_within(x, west, east):
-    """Whether longitude ``x`` lies in the arc from ``west`` eastward to ``east`` (``west > east``: across 180)."""
-    return np.where(west <= east, (x >= west) & (x <= east), (x >= west) | (x <= east))
 
 
 def _overlaps(bounds: np.ndarray, bbox: tuple[float, float, float, float]) -> np.ndarray:
@@ -113,7 +109,7 @@ def _overlaps(bounds: np.ndarray, bbox: tuple[float, float, float, float]) -> np
     """
     lat0, lon0, lat1, lon1 = bbox
     w, e = bounds[:, 1], bounds[:, 3]
-    along = _lon_within(lon0, w, e) | _lon_within(w, lon0, lon1)
+    along = lon_within(lon0, w, e) | lon_within(w, lon0, lon1)
     return (bounds[:, 0] <= lat1) & (bounds[:, 2] >= lat0) & along
 
 
@@ -124,6 +120,11 @@ class OsmData:
     roads: OsmWays
     buildings: OsmWays
     path: Path | None = None
+
+    def roads_within(self, bbox: tuple[float, float, float, float], bounds: np.ndarray | None = None) -> OsmData:
+        """The roads that :meth:`OsmWays.touching` ``bbox`` keeps, no buildings (what a label network needs)."""
+        return OsmData(roads=self.roads.subset(self.roads.touching(bbox, bounds)),
+                       buildings=self.buildings.subset(np.zeros(len(self.buildings), dtype=bool)), path=self.path)
 
 
 class _WayCollector:
