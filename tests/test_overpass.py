@@ -11,8 +11,9 @@ import pytest
 from afford._errors import InputError, NetworkError
 from afford._http import HttpConfig
 from afford.cli import main
+from afford.geo import parse_bbox
 from afford.osm import OverpassConfig, RoadNetwork, fetch_overpass
-from afford.osm.overpass import overpass_query, parse_bbox
+from afford.osm.overpass import overpass_query
 from osm_fixtures import OsmBuilder
 from replay_server import Fault, ReplayServer
 
@@ -79,9 +80,9 @@ def test_overpass_runtime_error_is_not_cached(tmp_path):
 
 def test_bbox_checks():
     assert parse_bbox("60,5,60.1,5.1") == (60.0, 5.0, 60.1, 5.1)
-    with pytest.raises(InputError, match="four numbers"):
+    with pytest.raises(InputError, match="has 3 numbers, expected four"):
         parse_bbox("60,5,60.1")
-    with pytest.raises(InputError, match="S < N"):
+    with pytest.raises(InputError, match="south 61.0 must be below north 60.0"):
         parse_bbox("61,5,60,6")
     with pytest.raises(InputError, match="square degrees"):
         fetch_overpass((50, 0, 52, 2), "x.json")

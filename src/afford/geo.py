@@ -106,6 +106,60 @@ def bbox_around(lat_deg: ArrayLike, lon_deg: ArrayLike, margin_m: float) -> tupl
     return lat_min, (west + 180.0) % 360.0 - 180.0, lat_max, (east + 180.0) % 360.0 - 180.0  # crosses 180
 
 
+#: A box with ``W > E`` wider than this is refused by :func:`check_bbox` as W and E given the wrong way
+#: round, not read as a box across the antimeridian: ``37.7,-122.4,37.8,-122.5`` (San Francisco with W
+#: and E swapped) would otherwise be the whole Earth except San Francisco.
+MAX_WRAPPED_WIDTH_DEG = 180.0
+
+
+def lon_width_deg(west_deg: float, east_deg: float) -> float:
+    """Degrees of longitude from ``west`` eastward to ``east`` (across the antimeridian when ``west > east``)."""
+    return east_deg - west_deg if west_deg <= east_deg else east_deg - west_deg + 360.0
+
+
+def parse_bbox(text: str) -> tuple[float, float, float, float]:
+    """``"S,W,N,E"`` degrees (``"37.79,-122.41,37.80,-122.40"``) -> the box :func:`check_bbox` returns.
+
+    ``W > E`` is a box across the antimeridian: ``"-17,178,-16,-179"``.
+    """
+    from afford._errors import InputError
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InputError(f"bbox {text!r} is not four numbers S,W,N,E") from None
+    if len(values) != 4:
+        raise InputError(f"bbox {text!r} has {len(values)} numbers, expected four: S,W,N,E")
+    return check_bbox((values[0], values[1], values[2], values[3]))
+
+
+def check_bbox(bbox: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """Check a box given as ``(south, west, north, east)`` degrees and return it as floats.
+
+    ``west > east`` is a box across the antimeridian, as in GeoJSON (RFC 7946, 5.2): ``(-17, 178, -16, -179)``
+    holds 178 E to 179 W. Such a box wider than :data:`MAX_WRAPPED_WIDTH_DEG` is refused, as W and E
+    most likely swapped.
+
+    Raises
+    ------
+    InputError
+        A value not finite or out of range, ``south >= north``, ``west == east``, or a swapped-looking box.
+    """
+    from afford._errors import InputError
+
+    south, west, north, east = (float(v) for v in bbox)
+    if not all(math.isfinite(v) for v in (south, west, north, east)):
+        raise InputError(f"bbox {tuple(bbox)} has a non-finite value (order is S,W,N,E)")
+    if not -90 <= south < north <= 90:
+        raise InputError(f"bbox south {south} must be below north {north}, both in [-90, 90] (order is S,W,N,E)")
+    if not (-180 <= west <= 180 and -180 <= east <= 180 and west != east):
+        raise InputError(f"bbox west {west} and east {east} must differ, both in [-180, 180] (order is S,W,N,E)")
+    if west > east and lon_width_deg(west, east) > MAX_WRAPPED_WIDTH_DEG:
+        raise InputError(f"bbox west {west} lies east of east {east}: that is a box across the antimeridian "
+                         f"{lon_width_deg(west, east):.1f} degrees wide; were W and E swapped? (order is S,W,N,E)")
+    return south, west, north, east
+
+
 def in_bbox(lat_deg: ArrayLike, lon_deg: ArrayLike, bbox: tuple[float, float, float, float]) -> NDArray[np.bool_]:
     """Whether points lie in a box of :func:`bbox_around` (one with ``lon_min > lon_max`` crosses 180)."""
     lat = np.asarray(lat_deg, np.float64)

@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(227, "--size", help="View width and height in pixels."),
         fov: float = typer.Option(100.0, "--fov", help="Horizontal field of view, degrees."),
         quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of the views."),
-        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads that reach into this box (a city out of a country extract). A local folder whose panoramas the map's one frame cannot hold (the map spans more than ~500 km east-west) gets the box around them by itself."),
+        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads that reach into this box (a city out of a country extract; W > E crosses the antimeridian). A local folder whose panoramas the map's one frame cannot hold (the map spans more than ~500 km east-west) gets the box around them by itself."),
     ) -> None:
         """Crop every panorama to perspective views, label them from OSM, and write DIR/images + DIR/views.parquet."""
         import time
@@ -38,13 +38,12 @@ def register(app: typer.Typer) -> None:
         from afford._errors import InputError
         from afford.cli._summary import print_label_summary
         from afford.dataset.builder import BuildConfig, build_dataset, open_source
-        from afford.geo import LocalFrame, bbox_around
+        from afford.geo import LocalFrame, bbox_around, parse_bbox
         from afford.imagery.crop import CropConfig
         from afford.label import summarize
         from afford.label.labeller import MAX_SCALE_ERROR
         from afford.label.regions import TILE_MARGIN_M, RegionalNetworks
         from afford.osm import RoadConfig, RoadNetwork, read_osm
-        from afford.osm.overpass import parse_bbox
 
         offsets = None
         if yaw_offsets:

@@ -139,7 +139,7 @@ def fetch_gsv(
 
 @fetch_app.command("mapillary")
 def fetch_mapillary(
-    bbox: str = typer.Option(..., "--bbox", help="S,W,N,E in degrees, e.g. 37.79,-122.41,37.80,-122.40."),
+    bbox: str = typer.Option(..., "--bbox", help="S,W,N,E in degrees, e.g. 37.79,-122.41,37.80,-122.40 (W > E crosses the antimeridian)."),
     out: Path = typer.Option(..., "--out", help="Output folder: panos/, perspective/, panoramas.csv, perspective.csv."),
     panos_only: bool = typer.Option(False, "--panos-only", help="Keep only 360 panoramas."),
     max_images: int = typer.Option(None, "--max", help="Stop after this many saved images (default: all in the box)."),

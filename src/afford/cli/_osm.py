@@ -11,7 +11,7 @@ osm_app = typer.Typer(help="Fetch OpenStreetMap data and inspect road networks."
 
 @osm_app.command("fetch")
 def fetch(
-    bbox: str = typer.Option(..., "--bbox", help="S,W,N,E in degrees."),
+    bbox: str = typer.Option(..., "--bbox", help="S,W,N,E in degrees (W > E: a box across the antimeridian, asked as its two halves)."),
     out: Path = typer.Option(..., "--out", help="Output .json or .json.gz (Overpass JSON)."),
     url: str | None = typer.Option(None, "--url", help="Overpass interpreter URL (default: $AFFORD_OVERPASS_URL or overpass-api.de)."),
     cache_dir: Path | None = typer.Option(None, "--cache-dir", help="Cache folder (default: $AFFORD_CACHE_DIR/overpass or ~/.cache/afford/overpass)."),
@@ -24,8 +24,8 @@ def fetch(
     from rich.console import Console
 
     from afford._http import _redact
+    from afford.geo import parse_bbox
     from afford.osm import OverpassConfig, fetch_overpass
-    from afford.osm.overpass import parse_bbox
 
     box = parse_bbox(bbox)
     cfg = OverpassConfig()

@@ -49,6 +49,7 @@ import numpy as np
 
 from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
 from afford._http import HttpClient, HttpConfig
+from afford.geo import check_bbox, lon_width_deg, parse_bbox
 from afford.imagery.base import Panorama, check_equirect, check_pano_id, is_blank_or_partial
 from afford.imagery.crawl import CrawlState, ImageRejected
 
@@ -73,31 +74,21 @@ class BBox(NamedTuple):
 
     @classmethod
     def parse(cls, text: str) -> BBox:
-        """Parse ``"S,W,N,E"`` (degrees), e.g. ``"37.79,-122.41,37.80,-122.40"``."""
-        try:
-            values = [float(v) for v in text.split(",")]
-        except ValueError:
-            raise InputError(f"bbox {text!r} is not four numbers S,W,N,E") from None
-        if len(values) != 4:
-            raise InputError(f"bbox {text!r} has {len(values)} numbers, expected four: S,W,N,E")
-        return cls(*values).checked()
+        """Parse ``"S,W,N,E"`` (degrees), e.g. ``"37.79,-122.41,37.80,-122.40"`` (:func:`afford.geo.parse_bbox`).
+
+        ``W > E`` is a box across the antimeridian (``"-17,178,-16,-179"``).
+        """
+        return cls(*parse_bbox(text))
 
     def checked(self) -> BBox:
-        s, w, n, e = self
-        if not all(math.isfinite(v) for v in self):
-            raise InputError(f"bbox {tuple(self)} has a non-finite value")
-        if not (-90 <= s < n <= 90):
-            raise InputError(f"bbox south {s} must be below north {n}, both in [-90, 90] (order is S,W,N,E)")
-        if not (-180 <= w < e <= 180):
-            raise InputError(f"bbox west {w} must be west of east {e}, both in [-180, 180] (order is S,W,N,E)")
-        return self
+        return BBox(*check_bbox(tuple(self)))
 
     @property
     def area_deg2(self) -> float:
-        return (self.north - self.south) * (self.east - self.west)
+        return (self.north - self.south) * lon_width_deg(self.west, self.east)
 
     def quadrants(self) -> tuple[BBox, BBox, BBox, BBox]:
-        """SW, SE, NW, NE quarters (a fixed order, so listings are deterministic)."""
+        """SW, SE, NW, NE quarters (a fixed order, so listings are deterministic); of a box not across 180."""
         mid_lat, mid_lon = (self.south + self.north) / 2, (self.west + self.east) / 2
         return (
             BBox(self.south, self.west, mid_lat, mid_lon),
@@ -107,7 +98,14 @@ class BBox(NamedTuple):
         )
 
     def tiles(self, max_area_deg2: float) -> list[BBox]:
-        """Split into a grid of equal boxes, each at most ``max_area_deg2``, south-west first."""
+        """Split into a grid of equal boxes, each at most ``max_area_deg2``, south-west first.
+
+        A box across the antimeridian is split at 180 first (its part east of 180 E, then the part west
+        of 180 W), so no tile crosses it: Mapillary wants ``minLon < maxLon``.
+        """
+        if self.west > self.east:
+            return (BBox(self.south, self.west, self.north, 180.0).tiles(max_area_deg2)
+                    + BBox(self.south, -180.0, self.north, self.east).tiles(max_area_deg2))
         side = math.sqrt(max_area_deg2)
         rows = max(1, math.ceil((self.north - self.south) / side))
         cols = max(1, math.ceil((self.east - self.west) / side))

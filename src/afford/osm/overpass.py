@@ -19,6 +19,7 @@ from pathlib import Path
 from afford._errors import InputError, NetworkError
 from afford._http import HttpClient, HttpConfig, _redact
 from afford._io import check_out_file, write_bytes_atomic
+from afford.geo import check_bbox, lon_width_deg
 from afford.osm.reader import overpass_to_osmdata
 
 DEFAULT_URL = "https://overpass-api.de/api/interpreter"
@@ -53,33 +54,16 @@ class OverpassConfig:
     http: HttpConfig = HttpConfig(timeout_s=600.0, retries=4, backoff_s=2.0)
 
 
-def parse_bbox(text: str) -> tuple[float, float, float, float]:
-    """``"S,W,N,E"`` (degrees) -> a checked tuple; raises :class:`InputError` with the problem."""
-    parts = [p.strip() for p in text.split(",")]
-    try:
-        south, west, north, east = (float(p) for p in parts)
-    except ValueError:
-        raise InputError(f"bbox {text!r} must be four numbers S,W,N,E in degrees") from None
-    return check_bbox((south, west, north, east))
-
-
-def check_bbox(bbox: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-    """Check ``(south, west, north, east)``: in range, non-empty, south < north, west < east."""
-    south, west, north, east = bbox
-    if not (-90 <= south < north <= 90 and -180 <= west < east <= 180):
-        raise InputError(f"bbox {bbox} must satisfy -90 <= S < N <= 90 and -180 <= W < E <= 180")
-    return south, west, north, east
-
-
 def overpass_query(bbox: tuple[float, float, float, float], *, server_timeout_s: int = 180) -> str:
-    """Overpass QL for every highway and building way in the box, with their nodes."""
+    """Overpass QL for every highway and building way in the box, with their nodes.
+
+    A box across the antimeridian (``W > E``) is asked as its two halves, east and west of 180, in one query.
+    """
     s, w, n, e = bbox
-    box = f"{s:.7f},{w:.7f},{n:.7f},{e:.7f}"
-    return (
-        f"[out:json][timeout:{server_timeout_s}];"
-        f'(way["highway"]({box});way["building"]({box}););'
-        "(._;>;);out;"
-    )
+    halves = [(w, e)] if w <= e else [(w, 180.0), (-180.0, e)]
+    boxes = [f"{s:.7f},{a:.7f},{n:.7f},{b:.7f}" for a, b in halves]
+    ways = "".join(f'way["{key}"]({box});' for box in boxes for key in ("highway", "building"))
+    return f"[out:json][timeout:{server_timeout_s}];({ways});(._;>;);out;"
 
 
 def fetch_overpass(
@@ -106,7 +90,7 @@ def fetch_overpass(
         Overpass refused the query for good (a 4xx other than 429, e.g. 400 for a bad query).
     """
     bbox = check_bbox(bbox)
-    area = (bbox[2] - bbox[0]) * (bbox[3] - bbox[1])
+    area = (bbox[2] - bbox[0]) * lon_width_deg(bbox[1], bbox[3])
     if area > config.max_area_deg2:
         raise InputError(
             f"bbox covers {area:.3f} square degrees, more than Overpass serves ({config.max_area_deg2}); "
