@@ -7,6 +7,7 @@ import re
 import pandas as pd
 import pytest
 
+from afford._errors import InputError
 from afford.cli import main
 from osm_fixtures import OsmBuilder, view
 
@@ -170,3 +171,34 @@ def test_a_rerun_after_a_kill_mid_write_leaves_no_temporary_file(osm_file, views
         (tmp_path / name).write_text("half writ")
     assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(out)]) == 0
     assert not list(tmp_path.glob(".*.tmp")) and out.is_file()
+
+
+def test_a_kill_between_the_config_and_the_labels_renames_is_detected(osm_file, views_csv, tmp_path, monkeypatch):
+    # the CSV and its config are two files: the config (with the CSV's hash) goes into place first,
+    # so labels left from an earlier write beside a newer config are refused, not read as its output
+    import afford._io as io_mod
+    from afford.label.io import read_label_config
+
+    out = tmp_path / "labels.csv"
+    assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(out)]) == 0
+    config = read_label_config(out)
+    assert config["labels_sha256"] and config["osm"] == str(osm_file) and "label" in config
+    old = out.read_bytes()
+    real = io_mod.os.replace
+
+    def killed_before_the_labels(src, dst):
+        if str(dst) == str(out):
+            raise KeyboardInterrupt
+        return real(src, dst)
+
+    monkeypatch.setattr(io_mod.os, "replace", killed_before_the_labels)
+    assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(out), "--diagnostics"]) == 1  # interrupted
+    monkeypatch.setattr(io_mod.os, "replace", real)
+    assert out.read_bytes() == old  # the old labels, beside the new config
+    with pytest.raises(InputError, match=r"labels\.csv: does not match labels\.csv\.config\.json"):
+        read_label_config(out)
+    assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(out)]) == 0
+    assert read_label_config(out) == config  # a rerun mends it
+    parquet = tmp_path / "labels.parquet"
+    assert main(["label", "--osm", str(osm_file), "--views", str(views_csv), "--out", str(parquet)]) == 0
+    assert read_label_config(parquet)["osm"] == str(osm_file)

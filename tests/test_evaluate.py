@@ -141,6 +141,31 @@ def test_interrupted_prediction_resumes_from_its_chunks(monkeypatch, tmp_path, r
     assert resumed["tasks"] == fresh["tasks"]
 
 
+def test_chunks_of_another_afford_version_are_predicted_again(monkeypatch, tmp_path, run_dir, toy):
+    import afford
+    import afford.evaluate as E
+    import afford.evaluate.predict as P
+
+    monkeypatch.setattr(E, "_CHUNK_VIEWS", 8)
+    real = P.predict_arrays
+    calls = {"n": 0}
+
+    def counting(run, images, *, batch_size=64):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(run, images, batch_size=batch_size)
+
+    monkeypatch.setattr(P, "predict_arrays", counting)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(run_dir, toy, out=tmp_path / "rep", config=FAST)
+    assert len(list((tmp_path / "rep" / ".partial").glob("chunk_*.npz"))) == 1
+    monkeypatch.setattr(afford, "__version__", afford.__version__ + ".post1")  # upgraded between the two runs
+    calls["n"] = 10
+    evaluate(run_dir, toy, out=tmp_path / "rep", config=FAST)
+    assert calls["n"] == 10 + -(-len(_test_rows(toy)) // 8)  # every chunk predicted again, the saved one too
+
+
 # --------------------------------------------------------------------------- human answers
 
 

@@ -589,7 +589,8 @@ def evaluate(
     run_config = _plain(run.config)
     key = {"checkpoint_sha256": ckpt_sha, "views_sha256": views_sha, "images_sha256": images_fingerprint(dataset, views),
            "split": config.split,
-           "chunk_views": _CHUNK_VIEWS, "which": config.which}
+           "chunk_views": _CHUNK_VIEWS, "which": config.which,
+           "afford_version": __version__}  # a resume after an upgrade predicts again: preprocessing may have changed
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_report_temps(out)
     preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)

@@ -153,8 +153,10 @@ def _read_csv_strings(path: Path) -> tuple[pd.DataFrame, np.ndarray, list[tuple[
 def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | None = None) -> Path:
     """Write labels atomically: CSV with 2-decimal numbers and empty cells for unknown, or Parquet.
 
-    ``config`` (the label and road configs) is written beside a CSV as
-    ``<name>.config.json`` and into a Parquet file's schema metadata.
+    ``config`` (the label and road configs) is written beside a CSV as ``<name>.config.json``, with
+    the CSV's ``labels_sha256``, and into a Parquet file's schema metadata. The config is renamed into
+    place just before the CSV: a kill between the two renames leaves a config whose hash the old CSV
+    does not have, which :func:`read_label_config` refuses.
     """
     path = check_table_path(path, option="the labels file")
     suffix = _suffix(path)
@@ -162,9 +164,10 @@ def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | 
     if suffix == ".csv":
         with atomic_path(path) as tmp:
             labels.to_csv(tmp, index=False, float_format="%.2f", na_rep="")
-        if config is not None:
-            with atomic_path(path.with_name(path.name + ".config.json")) as tmp:
-                tmp.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+            if config is not None:
+                with atomic_path(_config_path(path)) as ctmp:
+                    stamped = {**config, "labels_sha256": _sha256(tmp)}
+                    ctmp.write_text(json.dumps(stamped, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     else:
         table = pa.Table.from_pandas(labels, preserve_index=False)
         if config is not None:
@@ -174,3 +177,43 @@ def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | 
         with atomic_path(path) as tmp:
             pq.write_table(table, tmp)
     return path
+
+
+def read_label_config(path: str | Path) -> dict:
+    """The config a labels file was written with (:func:`write_label_table`).
+
+    Raises
+    ------
+    DataNotFoundError
+        No labels file, or a CSV without its ``.config.json``.
+    InputError
+        A CSV whose config names another CSV (``labels_sha256`` differs: the file was replaced or its
+        write was cut short), or a Parquet file without afford's label metadata.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataNotFoundError("no such labels file", path=path)
+    if _suffix(path) == ".parquet":
+        raw = (pq.read_schema(path).metadata or {}).get(b"afford.label")
+        if raw is None:
+            raise InputError("has no afford label config in its metadata (not written by afford label?)", path=path)
+        return json.loads(raw)
+    config_path = _config_path(path)
+    if not config_path.is_file():
+        raise DataNotFoundError(f"no {config_path.name} beside the labels", path=path)
+    config = json.loads(config_path.read_text(encoding="utf-8"))
+    if config.get("labels_sha256") != _sha256(path):
+        raise InputError(f"does not match {config_path.name} (another write, or one cut short): "
+                         "run afford label again", path=path)
+    return config
+
+
+def _config_path(path: Path) -> Path:
+    return path.with_name(path.name + ".config.json")
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
