@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(227, "--size", help="View width and height in pixels."),
         fov: float = typer.Option(100.0, "--fov", help="Horizontal field of view, degrees."),
         quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of the views."),
-        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads that reach into this box (a city out of a country extract; W > E crosses the antimeridian). A local folder whose panoramas the map's one frame cannot hold (the map spans more than ~500 km east-west) gets the box around them by itself."),
+        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: read only the map's roads that reach into this box (a city out of a country extract; W > E crosses the antimeridian). A local folder or synth: source whose panoramas the map's one frame cannot hold (the map spans more than ~500 km east-west) gets the box around them by itself."),
     ) -> None:
         """Crop every panorama to perspective views, label them from OSM, and write DIR/images + DIR/views.parquet."""
         import time
@@ -57,7 +57,7 @@ def register(app: typer.Typer) -> None:
         t0 = time.perf_counter()
         panoramas = open_source(source)
         read_box = None if bbox is None else parse_bbox(bbox)
-        positions = getattr(panoramas, "positions", None)  # a local folder knows them before any image is read
+        positions = getattr(panoramas, "positions", None)  # a local folder and the renderer know them before any image
         lat, lon = positions() if callable(positions) and len(panoramas) else (None, None)
         road = RoadConfig()
         # panoramas spread wider than any frame holds (a continent): one network per 1-degree cell
