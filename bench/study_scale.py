@@ -148,6 +148,44 @@ print(json.dumps({"read_s": t_read, "warm_s": t_warm, "rows": 0 if edges is None
 """
 
 
+CHILD_SYNTH = r"""
+import json, resource, sys, time
+from afford.synth import SynthSource
+path, box = sys.argv[1], tuple(float(v) for v in sys.argv[2].split(",")) if sys.argv[2] != "whole" else None
+t = time.perf_counter(); src = SynthSource(path, n_panos=200, seed=0, size=(512, 256), bbox=box)
+t_source = time.perf_counter() - t  # read the map, lay out the roads, sample the poses
+t = time.perf_counter(); src.scene; t_scene = time.perf_counter() - t
+t = time.perf_counter()
+for i in range(20):
+    src.render_panorama(i)
+t_render = (time.perf_counter() - t) / 20
+s = src.network.summary()
+print(json.dumps({"source_s": t_source, "scene_s": t_scene, "render_s": t_render, "road_km": s["road_km"],
+                  "buildings": src.scene.counts["osm_buildings"],
+                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def synth_out_of_country(work: Path, copies: int) -> None:
+    """The renderer on one copy of Helsinki: the city's own map, and a box out of the ``copies``-copy map."""
+    pbf = work / f"country-{copies}.osm.pbf"
+    if not pbf.is_file():
+        make_country(copies, pbf)
+    one = work / "country-1.osm.pbf"
+    if not one.is_file():
+        make_country(1, one)
+    lat, lon = _first_copy_centre(copies)
+    box = ",".join(f"{v:.6f}" for v in (lat - 0.03, lon - 0.06, lat + 0.03, lon + 0.06))  # about one copy
+    rows = [("the city's own map (1 copy), whole", child(CHILD_SYNTH, [str(one), "whole"], 3600)),
+            (f"a box around copy 0 out of the {copies}-copy map (synth:MAP?bbox=)", child(CHILD_SYNTH, [str(pbf), box], 3600))]
+    print("\nthe renderer (200 poses, 512x256 panoramas, llvmpipe):\n")
+    print("| map | read + layout + poses s | scene s | ms per panorama | road km | OSM buildings | peak MB |")
+    print("|---|---|---|---|---|---|---|")
+    for name, r in rows:
+        print(f"| {name} | " + (f"{r['source_s']:.1f} | {r['scene_s']:.1f} | {1000 * r['render_s']:.0f} | {r['road_km']:.1f} | "
+                               f"{r['buildings']:,} | {r['peak_mb']:,.0f} |" if isinstance(r, dict) else f"{r} | | | | | |"))
+
+
 def child(code: str, args: list[str], timeout_s: float) -> dict | str:
     try:
         res = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=timeout_s)
@@ -282,9 +320,15 @@ def main() -> int:
     ap.add_argument("--skip-distortion", action="store_true")
     ap.add_argument("--country-labels", action="store_true",
                     help="also run afford label on 100,000 views over the largest map and compare (about 3 minutes)")
+    ap.add_argument("--synth", action="store_true",
+                    help="also time the renderer on a box out of the largest map against the city's own map")
+    ap.add_argument("--synth-only", action="store_true", help="only the --synth part (about 2 minutes)")
     args = ap.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="afford-scale-"))
     work.mkdir(parents=True, exist_ok=True)
+    if args.synth_only:
+        synth_out_of_country(work, max(int(c) for c in args.copies.split(",")))
+        return 0
     rows = []
     for copies in [int(c) for c in args.copies.split(",")]:
         pbf = work / f"country-{copies}.osm.pbf"
@@ -318,6 +362,8 @@ def main() -> int:
         distortion(work)
     if args.country_labels:
         country_labels(work, max(int(c) for c in args.copies.split(",")))
+    if args.synth:
+        synth_out_of_country(work, max(int(c) for c in args.copies.split(",")))
     return 0
 
 
