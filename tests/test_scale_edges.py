@@ -162,3 +162,23 @@ def test_build_dataset_records_its_bbox_so_a_resume_with_another_box_is_refused(
     assert main([*args, "--bbox", "59.99,5.9,60.01,6.0", "--out", str(tmp_path / "boxed")]) == 0
     plain, boxed = (json.loads((tmp_path / d / "dataset.json").read_text())["provenance"] for d in ("plain", "boxed"))
     assert plain != boxed  # the box picks the network (and its frame) the views are labelled against
+
+
+# ------------------------------------------------------------------ the box's fast check from the way's WKB
+def test_the_box_check_from_wkb_keeps_what_the_exact_check_keeps(tmp_path):
+    # ways libosmium cannot write as a linestring take the exact check: one with a node the extract lacks
+    # (its located nodes cross the box), one whose nodes all share one position (inside), one node away
+    box = (0.0, 0.0, 1.0, 1.0)
+    nodes = {1: (0.5, -2.0), 3: (0.5, 2.0), 4: (0.5, 0.5), 5: (0.5, 0.5), 6: (5.0, 5.0), 7: (5.0, 5.1),
+             8: (-0.5, 0.5), 9: (1.5, 0.5)}
+    ways = {10: [1, 2, 3],  # node 2 missing: the road is split there, and neither piece has a node in the box
+            11: [4, 5],  # two nodes, one position (kept: nodes are told apart by id)
+            12: [6, 7],  # far away
+            13: [8, 9]}  # crosses the box north to south with both nodes outside it
+    path = raw_osm(tmp_path / "m.osm", nodes, ways)
+    whole = read_osm(path).roads
+    got = read_osm(path, bbox=box).roads
+    assert got.ids.tolist() == whole.ids[whole.touching(box)].tolist() == [11, 13]
+    nodes[2] = (0.5, 0.0)
+    path = raw_osm(tmp_path / "m2.osm", nodes, ways)
+    assert read_osm(path, bbox=box).roads.ids.tolist() == [10, 11, 13]

@@ -16,10 +16,12 @@ from __future__ import annotations
 import gzip
 import json
 import zlib
-from collections.abc import Collection
+from array import array
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from sys import intern
+from typing import Any
 
 import numpy as np
 
@@ -199,7 +201,11 @@ class _Wanted:
         lats = [n[1] for n in nodes if n is not None]
         if not lats:
             return False
-        lons = [n[2] for n in nodes if n is not None]
+        return self.touches(lats, [n[2] for n in nodes if n is not None])
+
+    def touches(self, lats: Sequence[float], lons: Sequence[float]) -> bool:
+        """Whether the bounding box of these (non-empty) positions overlaps the box (which must be set)."""
+        assert self.bbox is not None
         lat0, lon0, lat1, lon1 = self.bbox  # the scalar form of _overlaps (numpy per way would cost more than this)
         if min(lats) > lat1 or max(lats) < lat0:
             return False
@@ -284,6 +290,9 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
         keep = osmium.filter.TagFilter(*[("highway", h) for h in sorted(wanted.highways)])
     else:
         keep = osmium.filter.KeyFilter("highway", "building") if wanted.buildings else osmium.filter.KeyFilter("highway")
+    # A box drops most of a country's ways: their bounds come from the way's WKB, which libosmium writes
+    # in C++, at a third of the cost of asking each node for its position from Python.
+    wkb = osmium.geom.WKBFactory() if wanted.bbox is not None else None
     try:
         processor = (
             osmium.FileProcessor(str(path), osmium.osm.NODE | osmium.osm.WAY)
@@ -293,6 +302,8 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
         )
         for way in processor:
             if wanted.highways is not None and (hw := way.tags.get("highway")) is not None and hw not in wanted.highways:
+                continue
+            if wkb is not None and not _may_touch(wanted, wkb, way):
                 continue
             refs = way.nodes
             nodes = [(n.ref, loc.lat, loc.lon) if (loc := n.location).valid() else None for n in refs]
@@ -319,6 +330,26 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"cannot read OSM data (truncated or corrupt?): {message}", path=path) from None
     return OsmData(roads=roads.freeze(), buildings=buildings.freeze(), path=path)
+
+
+def _may_touch(wanted: _Wanted, factory: Any, way: Any) -> bool:
+    """False when every node of ``way`` has a position and their bounds miss ``wanted.bbox``; else True.
+
+    The positions are read from the way's little-endian WKB linestring (1 byte order, 4 type, 4 count,
+    then lon, lat doubles: the same doubles ``Location.lon``/``lat`` give). A way libosmium cannot write
+    (a node without a position, fewer than two distinct positions) is left to the exact check after.
+    """
+    import osmium
+
+    try:
+        raw = bytes.fromhex(factory.create_linestring(way))
+    except (RuntimeError, osmium.InvalidLocationError):  # too few positions, or one missing (a corrupt file
+        return True  # fails in the iterator, not here)
+    if raw[0] != 1:  # big-endian WKB (not on the little-endian machines libosmium writes it on here)
+        return True
+    xy = array("d")
+    xy.frombytes(raw[9:])
+    return wanted.touches(xy[1::2], xy[0::2])
 
 
 def _node_coords(path: Path, wanted: set[int]) -> dict[int, tuple[float, float]]:
