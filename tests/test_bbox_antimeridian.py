@@ -32,7 +32,7 @@ def test_a_box_with_west_east_of_east_crosses_the_antimeridian():
 def test_a_swapped_city_box_is_refused_not_read_as_the_rest_of_the_earth():
     with pytest.raises(InputError, match=r"359\.9 degrees wide; were W and E swapped"):
         parse_bbox("37.7,-122.4,37.8,-122.5")
-    for bad, match in [("1,2,3", "has 3 numbers"), ("a,b,c,d", "not four numbers"), ("0,5,1,5", "must differ"),
+    for bad, match in [("1,2,3", "has 3 numbers"), ("a,b,c,d", "not four numbers"), ("0,5,1,5", "different meridians"),
                        ("0,nan,1,2", "non-finite"), ("0,181,1,2", r"\[-180, 180\]"), ("2,0,1,1", "south 2.0 must be below")]:
         with pytest.raises(InputError, match=match):
             parse_bbox(bad)

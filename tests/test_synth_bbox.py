@@ -44,8 +44,9 @@ def test_a_box_reads_its_roads_only_in_a_frame_centred_on_it(wide_map):
     assert len(lat) == len(src) == 6 and in_bbox(lat, lon, BOX).all()
     assert [p.lat for p in src] == lat.tolist()
     assert src.describe()["bbox"] == list(BOX)
-    with pytest.raises(TypeError, match="not a RoadNetwork"):
-        SynthSource(src.network, bbox=BOX)
+    tight = (59.999, 5.949, 60.001, 5.951)  # with a network, a box only keeps the cameras inside it
+    again = SynthSource(src.network, n_panos=6, seed=1, bbox=tight)
+    assert again.network is src.network and in_bbox(again.poses.true_lat, again.poses.true_lon, tight).all()
 
 
 def test_the_spec_takes_a_bbox(wide_map):
@@ -77,3 +78,20 @@ def test_build_dataset_renders_a_box_out_of_a_continent(wide_map, tmp_path):
     provenance = json.loads((out / "dataset.json").read_text())["provenance"]
     assert provenance["renderer"]["bbox"] == list(BOX) and provenance["bbox"].startswith("auto")
     assert np.isfinite(views["heading_angle_deg"]).all()
+
+
+def test_render_sheet_takes_a_bbox(wide_map, tmp_path, capsys):
+    from afford.synth.render import RendererUnavailableError, create_context
+
+    try:
+        create_context().release()
+    except RendererUnavailableError as exc:
+        pytest.skip(f"no EGL OpenGL context on this machine: {exc}")
+    out = tmp_path / "sheet.png"
+    args = ["render-sheet", "--osm", str(wide_map), "--out", str(out), "--n", "2", "--cols", "2", "--size", "32",
+            "--candidates", "20"]
+    assert main(args) == 2
+    assert "where the cameras stand" in capsys.readouterr().err
+    assert main([*args, "--bbox", "59.99,5.93,60.01,5.97"]) == 0
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert len(meta["views"]) == 2 and all(v["status"] == "ok" for v in meta["views"])

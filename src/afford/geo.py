@@ -117,6 +117,17 @@ def lon_width_deg(west_deg: float, east_deg: float) -> float:
     return east_deg - west_deg if west_deg <= east_deg else east_deg - west_deg + 360.0
 
 
+def split_at_antimeridian(west_deg: float, east_deg: float) -> list[tuple[float, float]]:
+    """``[(west, east)]`` for an arc not across 180; else its parts east of 180 E and west of 180 W.
+
+    A part of no width (a box ending on the antimeridian, ``east = -180`` or ``west = 180``) is left out,
+    so every part has ``west < east`` (what Overpass and Mapillary take).
+    """
+    if west_deg <= east_deg:
+        return [(west_deg, east_deg)]
+    return [(w, e) for w, e in ((west_deg, 180.0), (-180.0, east_deg)) if w < e]
+
+
 def parse_bbox(text: str) -> tuple[float, float, float, float]:
     """``"S,W,N,E"`` degrees (``"37.79,-122.41,37.80,-122.40"``) -> the box :func:`check_bbox` returns.
 
@@ -152,8 +163,9 @@ def check_bbox(bbox: tuple[float, float, float, float]) -> tuple[float, float, f
         raise InputError(f"bbox {tuple(bbox)} has a non-finite value (order is S,W,N,E)")
     if not -90 <= south < north <= 90:
         raise InputError(f"bbox south {south} must be below north {north}, both in [-90, 90] (order is S,W,N,E)")
-    if not (-180 <= west <= 180 and -180 <= east <= 180 and west != east):
-        raise InputError(f"bbox west {west} and east {east} must differ, both in [-180, 180] (order is S,W,N,E)")
+    if not (-180 <= west <= 180 and -180 <= east <= 180 and west != east) or (west, east) == (180.0, -180.0):
+        raise InputError(f"bbox west {west} and east {east} must be different meridians, both in [-180, 180] "
+                         "(order is S,W,N,E)")
     if west > east and lon_width_deg(west, east) > MAX_WRAPPED_WIDTH_DEG:
         raise InputError(f"bbox west {west} lies east of east {east}: that is a box across the antimeridian "
                          f"{lon_width_deg(west, east):.1f} degrees wide; were W and E swapped? (order is S,W,N,E)")

@@ -110,15 +110,18 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(227, "--size", min=16, max=1024, help="View side, pixels."),
         candidates: int = typer.Option(400, "--candidates", min=1, help="Poses to choose the views from."),
         weather: str = typer.Option("clear,overcast,fog,dusk", "--weather", help="Weathers, comma-separated."),
+        bbox: str | None = typer.Option(None, "--bbox", help="S,W,N,E degrees: render only this box of the map (a city out of a country extract; W > E crosses the antimeridian)."),
     ) -> None:
         """Render a contact sheet of synthetic perspective views of a map with their labels written under each."""
         from rich.console import Console
 
         from afford._errors import InputError
         from afford._io import check_out_file
+        from afford.geo import LocalFrame, parse_bbox
         from afford.osm import RoadNetwork
         from afford.synth import SynthSource
         from afford.synth.sheet import render_sheet
+        from afford.synth.source import bbox_centre
 
         styles = {"eu": ["eu"], "us": ["us"], "fi": ["fi"], "both": ["eu", "us"]}.get(markings)
         if styles is None:
@@ -126,9 +129,11 @@ def register(app: typer.Typer) -> None:
         console = Console(stderr=True)
         check_out_file(out)  # before rendering, not after it
         path = _map_path(osm)
+        box = None if bbox is None else parse_bbox(bbox)
         with console.status(f"reading {path}"):
-            network = RoadNetwork.from_file(path)
-        sources = [SynthSource(network, n_panos=candidates, seed=seed, markings=m, weather=weather) for m in styles]
+            network = RoadNetwork.from_file(path, bbox=box, frame=None if box is None else LocalFrame(*bbox_centre(box)))
+        sources = [SynthSource(network, n_panos=candidates, seed=seed, markings=m, weather=weather, bbox=box)
+                   for m in styles]
         try:
             with console.status(f"rendering {n} views"):
                 render_sheet(sources, out, n=n, cols=cols, size=size)

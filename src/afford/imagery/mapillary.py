@@ -49,7 +49,7 @@ import numpy as np
 
 from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
 from afford._http import HttpClient, HttpConfig
-from afford.geo import check_bbox, lon_width_deg, parse_bbox
+from afford.geo import check_bbox, lon_width_deg, parse_bbox, split_at_antimeridian
 from afford.imagery.base import Panorama, check_equirect, check_pano_id, is_blank_or_partial
 from afford.imagery.crawl import CrawlState, ImageRejected
 
@@ -104,8 +104,8 @@ class BBox(NamedTuple):
         of 180 W), so no tile crosses it: Mapillary wants ``minLon < maxLon``.
         """
         if self.west > self.east:
-            return (BBox(self.south, self.west, self.north, 180.0).tiles(max_area_deg2)
-                    + BBox(self.south, -180.0, self.north, self.east).tiles(max_area_deg2))
+            return [t for w, e in split_at_antimeridian(self.west, self.east)
+                    for t in BBox(self.south, w, self.north, e).tiles(max_area_deg2)]
         side = math.sqrt(max_area_deg2)
         rows = max(1, math.ceil((self.north - self.south) / side))
         cols = max(1, math.ceil((self.east - self.west) / side))

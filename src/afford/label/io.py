@@ -194,17 +194,30 @@ def read_label_config(path: str | Path) -> dict:
     if not path.is_file():
         raise DataNotFoundError("no such labels file", path=path)
     if _suffix(path) == ".parquet":
-        raw = (pq.read_schema(path).metadata or {}).get(b"afford.label")
+        try:
+            raw = (pq.read_schema(path).metadata or {}).get(b"afford.label")
+        except (OSError, pa.ArrowException) as exc:
+            raise InputError(f"not a readable Parquet file ({str(exc).splitlines()[0]})", path=path) from None
         if raw is None:
             raise InputError("has no afford label config in its metadata (not written by afford label?)", path=path)
-        return json.loads(raw)
+        return _config_object(raw, path)
     config_path = _config_path(path)
     if not config_path.is_file():
         raise DataNotFoundError(f"no {config_path.name} beside the labels", path=path)
-    config = json.loads(config_path.read_text(encoding="utf-8"))
+    config = _config_object(config_path.read_bytes(), config_path)
     if config.get("labels_sha256") != _sha256(path):
         raise InputError(f"does not match {config_path.name} (another write, or one cut short): "
                          "run afford label again", path=path)
+    return config
+
+
+def _config_object(raw: bytes, path: Path) -> dict:
+    try:
+        config = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"label config is not valid JSON ({exc})", path=path) from None
+    if not isinstance(config, dict):
+        raise InputError(f"label config is a JSON {type(config).__name__}, not an object", path=path)
     return config
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from afford._errors import InputError, NetworkError
 from afford._http import HttpClient, HttpConfig, _redact
 from afford._io import check_out_file, write_bytes_atomic
-from afford.geo import check_bbox, lon_width_deg
+from afford.geo import check_bbox, lon_width_deg, split_at_antimeridian
 from afford.osm.reader import overpass_to_osmdata
 
 DEFAULT_URL = "https://overpass-api.de/api/interpreter"
@@ -60,8 +60,7 @@ def overpass_query(bbox: tuple[float, float, float, float], *, server_timeout_s:
     A box across the antimeridian (``W > E``) is asked as its two halves, east and west of 180, in one query.
     """
     s, w, n, e = bbox
-    halves = [(w, e)] if w <= e else [(w, 180.0), (-180.0, e)]
-    boxes = [f"{s:.7f},{a:.7f},{n:.7f},{b:.7f}" for a, b in halves]
+    boxes = [f"{s:.7f},{a:.7f},{n:.7f},{b:.7f}" for a, b in split_at_antimeridian(w, e)]
     ways = "".join(f'way["{key}"]({box});' for box in boxes for key in ("highway", "building"))
     return f"[out:json][timeout:{server_timeout_s}];({ways});(._;>;);out;"
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from afford.geo import in_bbox
 from afford.osm import RoadNetwork
 from afford.synth.config import SynthConfig
 from afford.synth.layout import RoadLayout
@@ -78,55 +79,48 @@ class Poses:
         return pd.DataFrame({k: getattr(self, k) for k in self.__dataclass_fields__})
 
 
-def sample_poses(network: RoadNetwork, layout: RoadLayout, config: SynthConfig, *, n: int | None = None) -> Poses:
+def sample_poses(network: RoadNetwork, layout: RoadLayout, config: SynthConfig, *, n: int | None = None,
+                 bbox: tuple[float, float, float, float] | None = None) -> Poses:
     """``n`` (default ``config.n_panos``) poses, deterministic for ``config.seed``.
+
+    ``bbox`` (``south, west, north, east`` degrees; ``west > east`` across 180): every pose stands
+    inside it (true position), drawn on the edges with a shape point in it. The ways that reach into a
+    box are read whole, so without this the cameras would also stand on a long road's far parts.
 
     Raises
     ------
     InputError
-        If the network has no edge long enough to hold a pose outside junctions.
+        If the network (or the box) has no edge long enough to hold a pose outside junctions.
     """
     from afford._errors import InputError
 
     n = config.n_panos if n is None else n
     rng = np.random.default_rng([config.seed, 0x905E])
-    cand_edge, cand_back, lo, hi = _candidates(network, layout)
-    if not len(cand_edge):
-        raise InputError(f"no road edge of {network.source or 'this map'} is long enough to place a camera on")
-    lanes_c = layout.lanes_of(cand_edge, cand_back)
-    length_c = network.edge_length_m[cand_edge]
-    # Junction poses: candidates whose travel direction ends at a junction with room before it.
-    end_c = np.where(cand_back, network.edge_u[cand_edge], network.edge_v[cand_edge])
-    trim_c = np.where(cand_back, layout.trim0[cand_edge], layout.trim1[cand_edge])
-    go_lo = trim_c + _JUNCTION_AHEAD_M[0]
-    go_hi = np.minimum(trim_c + _JUNCTION_AHEAD_M[1], np.where(cand_back, hi, length_c - lo))
-    go_lo = np.maximum(go_lo, np.where(cand_back, lo, length_c - hi))
-    junction_ok = (network.node_degree[end_c] >= 3) & (go_hi > go_lo)
-    near = rng.random(n) < (config.junction_fraction if junction_ok.any() else 0.0)
-    w_uniform = (hi - lo) * lanes_c
-    w_junction = np.where(junction_ok, lanes_c, 0.0)
-    pick = np.where(
-        near,
-        rng.choice(len(cand_edge), size=n, p=w_junction / max(w_junction.sum(), 1e-12)) if junction_ok.any() else 0,
-        rng.choice(len(cand_edge), size=n, p=w_uniform / w_uniform.sum()),
-    )
-    if config.bike_lane_fraction > 0:  # oversample roads with bike lanes (rare in most maps)
-        bike_c = network.way_bike_lane[network.edge_way[cand_edge]]
-        if bike_c.any():
-            w_bike = np.where(bike_c, w_uniform, 0.0)
-            on_bike = ~near & (rng.random(n) < config.bike_lane_fraction)
-            pick = np.where(on_bike, rng.choice(len(cand_edge), size=n, p=w_bike / w_bike.sum()), pick)
-    edge, backward = cand_edge[pick], cand_back[pick]
-    to_go = rng.uniform(go_lo[pick], np.where(junction_ok[pick], go_hi[pick], go_lo[pick] + 1.0))
-    along = np.where(near, np.where(backward, to_go, length_c[pick] - to_go), rng.uniform(lo[pick], hi[pick]))
-
-    lanes = layout.lanes_of(edge, backward)
-    lane = np.floor(rng.random(n) * lanes).astype(np.int64)
-    jitter = np.clip(rng.normal(0.0, 1.0, n) * config.lateral_jitter_m, -_LATERAL_CLIP_M, _LATERAL_CLIP_M)
-    offset_v = layout.lane_centre_v(edge, backward, lane) + jitter
-    x, y, bearing = point_on_edge(network, edge, along, offset_v)
-    heading_grid = np.mod(bearing + np.where(backward, 180.0, 0.0) + rng.normal(0.0, 1.0, n) * config.heading_jitter_deg, 360.0)
-    weather = np.asarray(config.weather, dtype=object)[rng.integers(0, len(config.weather), n)]
+    cand = _candidates(network, layout)
+    if bbox is not None:
+        cand = tuple(a[_edges_in(network, bbox)[cand[0]]] for a in cand)
+    if not len(cand[0]):
+        where = "" if bbox is None else f" inside bbox {tuple(bbox)}"
+        raise InputError(f"no road edge of {network.source or 'this map'}{where} is long enough to place a camera on")
+    if bbox is None:
+        drawn = _draw(network, layout, config, rng, n, cand)
+    else:  # draw until n stand inside the box (rounds of the same stream: deterministic for the seed)
+        parts, have = [], 0
+        for _ in range(_MAX_ROUNDS):
+            part = _draw(network, layout, config, rng, n, cand)
+            lat, lon = network.frame.to_latlon(part["x"], part["y"])
+            inside = in_bbox(lat, lon, bbox)
+            parts.append({k: v[inside] for k, v in part.items()})
+            have += int(inside.sum())
+            if have >= n:
+                break
+        else:
+            raise InputError(f"the roads of {network.source or 'this map'} inside bbox {tuple(bbox)} hold too little "
+                             f"road to place {n} cameras on (in {_MAX_ROUNDS} rounds)")
+        drawn = {k: np.concatenate([q[k] for q in parts])[:n] for k in parts[0]}
+    x, y, edge, backward, along = drawn["x"], drawn["y"], drawn["edge"], drawn["backward"], drawn["along"]
+    lane, offset_v, near, heading_grid = drawn["lane"], drawn["offset_v"], drawn["near"], drawn["heading_grid"]
+    weather = drawn["weather"]
 
     conv = network.frame.convergence_deg(x, y)
     true_heading = np.mod(heading_grid - conv, 360.0)
@@ -193,6 +187,63 @@ def point_on_edge(network: RoadNetwork, edge: np.ndarray, along_m: np.ndarray, o
     px = a[:, 0] + t * (b[:, 0] - a[:, 0]) + offset_v_m * d[:, 1]
     py = a[:, 1] + t * (b[:, 1] - a[:, 1]) - offset_v_m * d[:, 0]
     return px, py, network.seg_bearing_grid_deg[s]
+
+
+_MAX_ROUNDS = 200  # rounds of n poses drawn to place n inside a box
+
+
+def _edges_in(network: RoadNetwork, bbox: tuple[float, float, float, float]) -> np.ndarray:
+    """Boolean per edge: one of its shape points lies in ``bbox``."""
+    lat, lon = network.frame.to_latlon(network.seg_xy0[:, 0], network.seg_xy0[:, 1])
+    lat1, lon1 = network.frame.to_latlon(network.seg_xy1[:, 0], network.seg_xy1[:, 1])
+    seg_in = in_bbox(lat, lon, bbox) | in_bbox(lat1, lon1, bbox)
+    counts = np.diff(network.edge_seg_offsets)
+    edge_of_seg = np.repeat(np.arange(len(counts)), counts)
+    hit = np.zeros(len(counts), dtype=bool)
+    hit[edge_of_seg[seg_in]] = True
+    return hit
+
+
+def _draw(network: RoadNetwork, layout: RoadLayout, config: SynthConfig, rng: np.random.Generator, n: int,
+          cand: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]) -> dict[str, np.ndarray]:
+    """``n`` poses (frame position, edge, direction, lane, heading, weather) from ``rng``, before GPS errors."""
+    cand_edge, cand_back, lo, hi = cand
+    lanes_c = layout.lanes_of(cand_edge, cand_back)
+    length_c = network.edge_length_m[cand_edge]
+    # Junction poses: candidates whose travel direction ends at a junction with room before it.
+    end_c = np.where(cand_back, network.edge_u[cand_edge], network.edge_v[cand_edge])
+    trim_c = np.where(cand_back, layout.trim0[cand_edge], layout.trim1[cand_edge])
+    go_lo = trim_c + _JUNCTION_AHEAD_M[0]
+    go_hi = np.minimum(trim_c + _JUNCTION_AHEAD_M[1], np.where(cand_back, hi, length_c - lo))
+    go_lo = np.maximum(go_lo, np.where(cand_back, lo, length_c - hi))
+    junction_ok = (network.node_degree[end_c] >= 3) & (go_hi > go_lo)
+    near = rng.random(n) < (config.junction_fraction if junction_ok.any() else 0.0)
+    w_uniform = (hi - lo) * lanes_c
+    w_junction = np.where(junction_ok, lanes_c, 0.0)
+    pick = np.where(
+        near,
+        rng.choice(len(cand_edge), size=n, p=w_junction / max(w_junction.sum(), 1e-12)) if junction_ok.any() else 0,
+        rng.choice(len(cand_edge), size=n, p=w_uniform / w_uniform.sum()),
+    )
+    if config.bike_lane_fraction > 0:  # oversample roads with bike lanes (rare in most maps)
+        bike_c = network.way_bike_lane[network.edge_way[cand_edge]]
+        if bike_c.any():
+            w_bike = np.where(bike_c, w_uniform, 0.0)
+            on_bike = ~near & (rng.random(n) < config.bike_lane_fraction)
+            pick = np.where(on_bike, rng.choice(len(cand_edge), size=n, p=w_bike / w_bike.sum()), pick)
+    edge, backward = cand_edge[pick], cand_back[pick]
+    to_go = rng.uniform(go_lo[pick], np.where(junction_ok[pick], go_hi[pick], go_lo[pick] + 1.0))
+    along = np.where(near, np.where(backward, to_go, length_c[pick] - to_go), rng.uniform(lo[pick], hi[pick]))
+
+    lanes = layout.lanes_of(edge, backward)
+    lane = np.floor(rng.random(n) * lanes).astype(np.int64)
+    jitter = np.clip(rng.normal(0.0, 1.0, n) * config.lateral_jitter_m, -_LATERAL_CLIP_M, _LATERAL_CLIP_M)
+    offset_v = layout.lane_centre_v(edge, backward, lane) + jitter
+    x, y, bearing = point_on_edge(network, edge, along, offset_v)
+    heading_grid = np.mod(bearing + np.where(backward, 180.0, 0.0) + rng.normal(0.0, 1.0, n) * config.heading_jitter_deg, 360.0)
+    weather = np.asarray(config.weather, dtype=object)[rng.integers(0, len(config.weather), n)]
+    return {"x": x, "y": y, "edge": edge, "backward": backward, "along": along, "lane": lane, "offset_v": offset_v,
+            "near": near, "heading_grid": heading_grid, "weather": weather}
 
 
 def _candidates(network: RoadNetwork, layout: RoadLayout):

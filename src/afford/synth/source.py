@@ -48,8 +48,8 @@ class SynthSource:
     bbox
         ``(south, west, north, east)`` degrees (``west > east``: across the antimeridian): read only the
         map's roads and buildings that reach into this box, in a frame centred on it: a city out of a
-        country extract. The renderer draws in one frame, so a map (or box) wider than one frame holds
-        within 0.1 % is refused.
+        country extract; every camera stands inside the box. With a network, only the latter. The renderer draws in one frame, so
+        cameras spread wider than one frame holds within 0.1 % (about 570 km east to west) are refused.
     **overrides
         Any other :class:`SynthConfig` field.
 
@@ -89,18 +89,16 @@ class SynthSource:
                 raise TypeError(f"pass either config= or keyword settings, not both (got {', '.join(clash)})")
         self.config = config
         self.bbox = None if bbox is None else check_bbox(bbox)
-        if isinstance(network_or_map_path, RoadNetwork):
-            if bbox is not None:
-                raise TypeError("bbox= reads a map file: pass the map's path, not a RoadNetwork")
+        if isinstance(network_or_map_path, RoadNetwork):  # a bbox then only keeps the cameras inside it
             self.network = network_or_map_path
             self.map_path = network_or_map_path.source
         else:
             self.map_path = Path(network_or_map_path)
-            frame = None if self.bbox is None else LocalFrame(*_bbox_centre(self.bbox))
+            frame = None if self.bbox is None else LocalFrame(*bbox_centre(self.bbox))
             self.network = RoadNetwork.from_file(self.map_path, frame=frame, bbox=self.bbox)
-        _check_one_frame(self.network, self.map_path)
         self.layout: RoadLayout = road_layout(self.network, config)
-        self.poses: Poses = sample_poses(self.network, self.layout, config)
+        self.poses: Poses = sample_poses(self.network, self.layout, config, bbox=self.bbox)
+        _check_one_frame(self.network, self.poses, self.map_path)
         self._key = _source_key(self.network, config)
         self._scene = None
         self._renderer = None
@@ -253,23 +251,26 @@ class SynthSource:
         self.close()
 
 
-def _bbox_centre(bbox: tuple[float, float, float, float]) -> tuple[float, float]:
+def bbox_centre(bbox: tuple[float, float, float, float]) -> tuple[float, float]:
     """``(lat, lon)`` of a box's centre, along the arc for one across the antimeridian."""
     south, west, north, east = bbox
     lon = west + lon_width_deg(west, east) / 2
     return (south + north) / 2, (lon + 180.0) % 360.0 - 180.0
 
 
-def _check_one_frame(network: RoadNetwork, path: Path | None) -> None:
-    """Refuse a network that its one frame stretches beyond what the labels allow (the scene is drawn in it)."""
+def _check_one_frame(network: RoadNetwork, poses: Poses, path: Path | None) -> None:
+    """Refuse poses that the network's one frame stretches beyond what the labels allow.
+
+    The scene is drawn in that frame, so what a camera sees is stretched as much as the frame is where
+    it stands; far parts of a long road read whole (no camera there) do not matter.
+    """
     from afford.label.labeller import MAX_SCALE_ERROR
 
-    lat, lon = network.frame.to_latlon(network.node_xy[:, 0], network.node_xy[:, 1])
-    _, stretch = network.frame.worst_scale_error(lat, lon, network.node_xy[:, 0])
+    _, stretch = network.frame.worst_scale_error(poses.true_lat, poses.true_lon, poses.x_m)
     if stretch > MAX_SCALE_ERROR:
-        raise InputError(f"one frame stretches this map's distances by {100 * stretch:.2f} % (the renderer draws "
-                         f"in one; at most {100 * MAX_SCALE_ERROR:g} %): render a city out of it with "
-                         "synth:MAP?bbox=S,W,N,E", path=path)
+        raise InputError(f"one frame stretches this map's distances by {100 * stretch:.2f} % where the cameras "
+                         f"stand (the renderer draws in one frame; at most {100 * MAX_SCALE_ERROR:g} %): render a "
+                         "city out of it with synth:MAP?bbox=S,W,N,E", path=path)
 
 
 def _source_key(network: RoadNetwork, config: SynthConfig) -> str:
