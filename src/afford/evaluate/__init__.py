@@ -618,6 +618,8 @@ def evaluate(
         mask, _, _ = task_rows(rows, task)
         true_all = rows[info.column].astype("Float64").to_numpy(dtype=np.float64, na_value=np.nan)
         pred_all = np.asarray(preds[task], np.float64)
+        if task == "num_lanes" and lanes_proba is not None:  # a diverged head: NaN probabilities decode to a class
+            pred_all = np.where(np.isfinite(lanes_proba).all(axis=1), pred_all, np.nan)  # refused below, as others are
         table[f"{task}_true"] = true_all
         table[f"{task}_pred"] = pred_all
         counts = {"n_unknown": n_unknown, "n_not_applicable": n_na}
