@@ -259,8 +259,18 @@ def _match(network: RoadNetwork, x: np.ndarray, y: np.ndarray, ref_deg: np.ndarr
     starts = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
     views = pi[starts]
     seg[views], t_out[views], offset[views] = si[starts], t[starts], dist[starts]
+    # A road on another level competes unless its nearest point is a node it shares with the winner's
+    # edge: a bridge and the road it continues meet there at one height (the view is at a bridge end).
+    counts = np.diff(np.r_[starts, len(pi)])
+    win_edge = np.repeat(network.seg_edge[si[starts]], counts)
+    edge = network.seg_edge[si]
+    at_u = (t <= 0.0) & (network.edge_seg_offsets[edge] == si)
+    at_v = (t >= 1.0) & (network.edge_seg_offsets[edge + 1] - 1 == si)
+    node = np.where(at_u, network.edge_u[edge], np.where(at_v, network.edge_v[edge], -1))
+    joined = (node >= 0) & ((node == network.edge_u[win_edge]) | (node == network.edge_v[win_edge]))
     lvl = network.way_level[network.seg_way[si]].astype(np.int64)
-    ambiguous[views] = np.minimum.reduceat(lvl, starts) != np.maximum.reduceat(lvl, starts)
+    other_level = (lvl != np.repeat(lvl[starts], counts)) & ~joined
+    ambiguous[views] = np.maximum.reduceat(other_level.astype(np.int8), starts) > 0
     return seg, t_out, offset, ambiguous
 
 
@@ -358,7 +368,7 @@ def _label_matched(network, cfg, idx, seg, t, x, y, heading_all, travel_all, has
 
     if "road_direction_deg" in out:
         cx = network.frame.convergence_deg(vx, vy)
-        out["road_direction_deg"][idx] = np.round(np.mod(tau - cx, 360.0), 2)
+        out["road_direction_deg"][idx] = np.mod(np.round(np.mod(tau - cx, 360.0), 2), 360.0)  # 359.996 rounds to 0, not 360
         out["oneway"][idx] = oneway
         out["level"][idx] = network.way_level[way]
         out["junction_walk_m"][idx] = np.where(walk_kind == JUNCTION, walk_m, np.nan)

@@ -94,10 +94,10 @@ def lanes_by_direction(tags: Mapping[str, str], oneway_dir: int) -> tuple[int, i
     """Lanes ``(forward, backward)`` along / against the node order (uncapped, or a negative code).
 
     One-way roads: ``lanes:forward`` (``oneway=-1``: ``lanes:backward``) in the
-    legal direction where tagged, else ``lanes`` (a contraflow bus lane is
-    counted in ``lanes`` and tagged as the other direction's); the other
-    direction has no lanes (code ``LANES_ZERO``, never used because travel
-    there is illegal). Two-way roads: ``lanes:forward`` / ``lanes:backward``;
+    legal direction where tagged, else ``lanes`` minus the other direction's
+    tagged lanes (a contraflow bus lane, counted in ``lanes``) and minus
+    ``lanes:both_ways``; the other direction has no lanes (code ``LANES_ZERO``,
+    never used because travel there is illegal). Two-way roads: ``lanes:forward`` / ``lanes:backward``;
     with only one of them, the other is ``lanes`` minus it and minus
     ``lanes:both_ways`` (a centre turn lane, OSM's ``lanes = forward + backward
     + both_ways``); with neither, half of ``lanes - lanes:both_ways``, at least 1.
@@ -105,7 +105,12 @@ def lanes_by_direction(tags: Mapping[str, str], oneway_dir: int) -> tuple[int, i
     total = parse_lanes(tags.get("lanes"))
     if oneway_dir != 0:
         legal = parse_lanes(tags.get("lanes:forward" if oneway_dir > 0 else "lanes:backward"))
-        legal = legal if legal > 0 else total
+        if legal <= 0 and total > 0:  # lanes = forward + backward + both_ways on one-way roads too
+            other = parse_lanes(tags.get("lanes:backward" if oneway_dir > 0 else "lanes:forward"))
+            left = total - max(other, 0) - max(parse_lanes(tags.get("lanes:both_ways")), 0)
+            legal = left if left > 0 else LANES_ZERO
+        elif legal <= 0:
+            legal = total
         return (legal, LANES_ZERO) if oneway_dir > 0 else (LANES_ZERO, legal)
     both_ways = parse_lanes(tags.get("lanes:both_ways"))
     if total > 0 and both_ways > 0:
