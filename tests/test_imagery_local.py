@@ -202,7 +202,8 @@ def test_sidecar_csv(tmp_path):
     assert "missing heading_deg" in skipped["p4 (" + str(root / "panoramas.csv") + ":5)"]
     assert any("unsafe panorama id '../p5'" in why for why in skipped.values())
     assert any(why.startswith("image missing") for why in skipped.values())
-    assert ("p1", f"duplicate pano_id (also {root / 'img' / 'one.jpg'})") in src.skipped
+    csv = root / "panoramas.csv"
+    assert (f"p1 ({csv}:8)", f"duplicate pano_id (also {csv}:3)") in src.skipped  # the line to fix, and the one kept
     assert len(src.skipped) == 5
 
 

@@ -60,9 +60,9 @@ _INTERPOLATION = {
     "cubic": cv2.INTER_CUBIC,
     "lanczos4": cv2.INTER_LANCZOS4,
 }
-# Kernel taps above/below a sample; source rows are clamped so that no tap wraps
-# across a pole (BORDER_WRAP is only right horizontally).
-_TAPS = {"nearest": (0, 0), "linear": (0, 1), "cubic": (1, 2), "lanczos4": (3, 4)}
+# Kernel taps above/below a sample; source rows are clamped so that no tap with weight wraps across
+# a pole (BORDER_WRAP is only right horizontally). At row H-1-lo the tap below the kernel has weight 0.
+_TAPS = {"nearest": (0, 0), "linear": (0, 0), "cubic": (1, 1), "lanczos4": (3, 3)}
 _YAW_DECIMALS = 3  # relative yaws are rounded to 1e-3 deg for caching (and for the crop itself)
 _TILT_DECIMALS = (
     2  # tilts are rounded to 1e-2 deg (Street View's own precision) for caching and cropping
@@ -446,10 +446,8 @@ class Cropper:
         return found
 
     def _prepare(self, pano: np.ndarray) -> np.ndarray:
-        check_equirect(pano, where="panorama")
-        if pano.shape[1] % 2:  # check_equirect allows 1 px slack; sample a true 2:1 image
-            pano = pano[:, :-1]
-        return _antialias(pano, self.config) if self.config.antialias else pano
+        check_equirect(pano, where="panorama")  # 1 px slack: an odd width still spans 360 deg, and the tables
+        return _antialias(pano, self.config) if self.config.antialias else pano  # are made for its shape
 
     def crop(
         self,

@@ -582,14 +582,12 @@ class LocalFolderSource:
             "xmp": self._scan_xmp,
         }[self.format]()
         self._panos: dict[str, Panorama] = {}
-        for pano in sorted(found, key=lambda p: p.pano_id):
-            if pano.pano_id in self._panos:
-                self._skip(
-                    pano.pano_id,
-                    f"duplicate pano_id (also {self._panos[pano.pano_id].extra.get('image')})",
-                )
+        kept_at: dict[str, str] = {}
+        for pano, where in sorted(found, key=lambda pw: pw[0].pano_id):  # stable: the first in the folder wins
+            if pano.pano_id in self._panos:  # named by where each was read, so the line to fix is known
+                self._skip(f"{pano.pano_id} ({where})", f"duplicate pano_id (also {kept_at[pano.pano_id]})")
             else:
-                self._panos[pano.pano_id] = pano
+                self._panos[pano.pano_id], kept_at[pano.pano_id] = pano, where
         self.links: dict[str, tuple[PanoLink, ...]] = {
             pid: p.links for pid, p in self._panos.items()
         }
@@ -600,19 +598,19 @@ class LocalFolderSource:
         self.skipped.append((what, reason))
         log.warning("skipped %s: %s", what, reason)
 
-    def _scan_gsv_xml(self) -> list[Panorama]:
+    def _scan_gsv_xml(self) -> list[tuple[Panorama, str]]:
         xml_dir = self.root / XML_DIR
         if not xml_dir.is_dir():
             raise DataNotFoundError(f"no {XML_DIR}/ folder (format gsv-xml)", path=self.root)
         out = []
         for path in sorted(xml_dir.glob("*.xml")):
             try:
-                out.append(_parse_gsv_xml(self.root, path))
+                out.append((_parse_gsv_xml(self.root, path), str(path)))
             except (_Skip, OSError) as exc:
                 self._skip(str(path), str(exc))
         return out
 
-    def _scan_sidecar(self) -> list[Panorama]:
+    def _scan_sidecar(self) -> list[tuple[Panorama, str]]:
         paths = [p for p in (self.root / SIDECAR_CSV, self.root / SIDECAR_JSON) if p.is_file()]
         if not paths:
             raise DataNotFoundError(
@@ -626,19 +624,19 @@ class LocalFolderSource:
         for line, row in _sidecar_rows(paths[0]):
             where = f"{paths[0]}:{line}"
             try:
-                out.append(_parse_sidecar_row(self.root, row, where))
+                out.append((_parse_sidecar_row(self.root, row, where), where))
             except (_Skip, OSError) as exc:
                 pid = row.get("pano_id") if isinstance(row, Mapping) else None
                 self._skip(f"{pid} ({where})" if pid else where, str(exc))
         return out
 
-    def _scan_xmp(self) -> list[Panorama]:
+    def _scan_xmp(self) -> list[tuple[Panorama, str]]:
         out = []
         for path in sorted(
             p for p in self.root.rglob("*") if p.suffix.lower() in _JPEG_SUFFIXES and p.is_file()
         ):
             try:
-                out.append(_parse_xmp_jpeg(path))
+                out.append((_parse_xmp_jpeg(path), str(path)))
             except (_Skip, OSError) as exc:
                 self._skip(str(path), str(exc))
         return out
