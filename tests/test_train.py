@@ -479,8 +479,8 @@ def test_paper_augmentation_warps_as_keras_apply_affine_transform():
              @ np.diag([zx, zy, 1.0]))  # fmt: skip
     h, w = 20, 24
     centre, back = np.eye(3), np.eye(3)
-    centre[:2, 2], back[:2, 2] = (h / 2 - 0.5, w / 2 - 0.5), (0.5 - h / 2, 0.5 - w / 2)
-    keras = centre @ keras @ back  # Keras's transform_matrix_offset_center
+    centre[:2, 2], back[:2, 2] = (h / 2 + 0.5, w / 2 + 0.5), (-0.5 - h / 2, -0.5 - w / 2)
+    keras = centre @ keras @ back  # Keras's transform_matrix_offset_center (o = size / 2 + 0.5, as released)
     img = np.random.default_rng(0).random((3, h, w))
     expected = np.stack([ndimage.affine_transform(c, keras[:2, :2], keras[:2, 2], order=1, mode="nearest") for c in img])
     m = keras_affine_matrix(*(torch.tensor([v], dtype=torch.float64) for v in (theta, tx, ty, shear, zx, zy)), h, w)

@@ -165,7 +165,8 @@ class Heads(nn.Module):
                 pred[t] = torch.sigmoid(out[:, 0])
             elif kind == "angle":
                 deg = out[:, 0] if self.loss_mode == "paper" else torch.rad2deg(torch.atan2(out[:, 0], out[:, 1]))
-                pred[t] = 180.0 - torch.remainder(180.0 - deg, 360.0)
+                wrapped = 180.0 - torch.remainder(180.0 - deg, 360.0)  # float32 can round 180 + eps to -180
+                pred[t] = torch.where(wrapped <= -180.0, wrapped + 360.0, wrapped)
             elif kind == "regression":
                 metres = out[:, 0] if self.loss_mode == "paper" else out[:, 0] * self.dist_std_m + self.dist_mean_m
                 pred[t] = metres.clamp(min=0.0)  # a distance ahead is never negative

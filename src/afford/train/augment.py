@@ -99,9 +99,11 @@ class KerasAffine(nn.Module):
 def keras_affine_matrix(theta_deg, tx, ty, shear_deg, zx, zy, h: int, w: int) -> torch.Tensor:
     """Keras's ``(N, 3, 3)`` matrix mapping output ``(row, col, 1)`` pixels to input pixels.
 
-    ``rotation(theta) @ shift(tx rows, ty cols) @ shear @ zoom(zx rows, zy cols)``, about the image
-    centre ``((h - 1) / 2, (w - 1) / 2)``; angles in degrees, shifts in pixels; every argument but
-    ``h``, ``w`` a ``(N,)`` tensor.
+    ``rotation(theta) @ shift(tx rows, ty cols) @ shear @ zoom(zx rows, zy cols)``, about the point
+    ``(h / 2 + 0.5, w / 2 + 0.5)``, where keras-preprocessing (every release, 1.0 to 1.1.2) and Keras up
+    to 2.4, the paper's, put it (``transform_matrix_offset_center``; half a pixel past the true centre
+    ``(h - 1) / 2``, which only unreleased code of late 2020 uses); angles in degrees, shifts in pixels;
+    every argument but ``h``, ``w`` a ``(N,)`` tensor.
     """
     t, s = theta_deg * (math.pi / 180.0), shear_deg * (math.pi / 180.0)
     one, zero = torch.ones_like(t), torch.zeros_like(t)
@@ -113,7 +115,7 @@ def keras_affine_matrix(theta_deg, tx, ty, shear_deg, zx, zy, h: int, w: int) ->
     shift = mat((one, zero, tx), (zero, one, ty), (zero, zero, one))
     shear = mat((one, -s.sin(), zero), (zero, s.cos(), zero), (zero, zero, one))
     zoom = mat((zx, zero, zero), (zero, zy, zero), (zero, zero, one))
-    oy, ox = h / 2.0 - 0.5, w / 2.0 - 0.5
+    oy, ox = h / 2.0 + 0.5, w / 2.0 + 0.5  # Keras's (not the true centre): the paper trained with it
     to_centre = torch.tensor([[1.0, 0.0, oy], [0.0, 1.0, ox], [0.0, 0.0, 1.0]], dtype=t.dtype, device=t.device)
     back = torch.tensor([[1.0, 0.0, -oy], [0.0, 1.0, -ox], [0.0, 0.0, 1.0]], dtype=t.dtype, device=t.device)
     return to_centre @ rotation @ shift @ shear @ zoom @ back
