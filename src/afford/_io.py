@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import glob
+import hashlib
 import json
 import os
 import tempfile
@@ -139,3 +140,12 @@ def check_out_file(out: str | Path, *, option: str = "--out", give: str = "the f
     if (blocker := file_above(out)) is not None:
         raise InputError(f"{option} cannot be created below {blocker}: it is a file, not a folder", path=out)
     return out
+
+
+def sha256_file(path: str | Path, *, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes, streamed."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()

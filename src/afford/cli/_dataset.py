@@ -36,6 +36,7 @@ def register(app: typer.Typer) -> None:
         )
 
         from afford._errors import InputError
+        from afford._io import sha256_file
         from afford.cli._summary import print_label_summary
         from afford.dataset.builder import BuildConfig, build_dataset, open_source
         from afford.geo import LocalFrame, bbox_around, parse_bbox
@@ -84,7 +85,9 @@ def register(app: typer.Typer) -> None:
                 console.print(f"{osm}: one frame cannot hold this map where the panoramas are; using only its "
                               f"roads within {TILE_MARGIN_M:,.0f} m of them", soft_wrap=True)
                 network = RoadNetwork.from_osm(data.roads_within(read_box), road, frame=LocalFrame.around(lat, lon))
-        provenance = {"source": source, "osm": str(osm)}
+        # the map's content, not only its path: a map fetched again between a kill and the resume would
+        # give the chunks already built one map's labels and the rest another's
+        provenance = {"source": source, "osm": str(osm), "osm_sha256": sha256_file(osm)}
         if boxed is not None:  # the box picks the network (and its frame): a resume with another is refused
             provenance["bbox"] = boxed
         if regional:

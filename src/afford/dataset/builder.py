@@ -273,14 +273,19 @@ def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
             old = json.loads(info.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise InputError(f"corrupt dataset.json ({exc.msg}); remove the folder to rebuild", path=info) from None
-        same = {k: old.get(k) for k in ("config", "provenance")} == {k: _jsonable(meta[k]) for k in ("config", "provenance")}
-        if not same:
+        differ = _differences({k: old.get(k) for k in ("config", "provenance")},
+                              {k: _jsonable(meta[k]) for k in ("config", "provenance")})
+        if differ:
             raise InputError(
-                "this folder holds a dataset built with other arguments; use a new --out folder or delete it",
-                path=out,
+                f"this folder holds a dataset built with other arguments ({', '.join(differ[:4])} differ); "
+                "use a new --out folder or delete it", path=out,
             )
         if old.get("state") == "complete" and (out / "views.parquet").is_file():
             return "complete"  # its temporary files went with the resume that completed it
+        if old.get("afford_version") != meta["afford_version"]:  # its chunks were cropped and labelled by another
+            raise InputError(f"this unfinished build was started by afford {old.get('afford_version')}, not "
+                             f"{meta['afford_version']}: its labels would mix two versions; use a new --out folder "
+                             "or delete it", path=out)
     remove_stale_temps(out, _OWN_FILES)  # a kill's (afford's own names only); stray images and .build/ go at the end
     if info.is_file():
         return "resume"
@@ -290,6 +295,14 @@ def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
     (out / ".build").mkdir(exist_ok=True)
     write_json_atomic(info, {**meta, "state": "building"})
     return "new"
+
+
+def _differences(a: Any, b: Any, where: str = "") -> list[str]:
+    """Dotted names of the entries where two JSON-like values differ (``config.crop.fov_deg``)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in sorted(set(a) | set(b), key=str)
+                for d in _differences(a.get(k), b.get(k), f"{where}.{k}" if where else str(k))]
+    return [] if a == b else [where or "the whole record"]
 
 
 _OWN_FILES = ("dataset.json", "views.parquet", "skipped.csv")  # what a build writes at the top of its folder

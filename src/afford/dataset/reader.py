@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import write_json_atomic
+from afford._io import sha256_file, write_json_atomic
 from afford.label.affordances import BY_NAME, TASK_NAMES
 
 REQUIRED_COLUMNS = ("view_id", "image", "status")
@@ -130,11 +130,7 @@ def _out_of_range(views: pd.DataFrame, task: str) -> str:
 
 def views_hash(dataset_dir: str | Path) -> str:
     """SHA-256 (hex) of ``views.parquet``'s bytes: identifies the dataset version in configs and caches."""
-    h = hashlib.sha256()
-    with open(Path(dataset_dir) / "views.parquet", "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256_file(Path(dataset_dir) / "views.parquet")
 
 
 def images_fingerprint(dataset_dir: str | Path, views: pd.DataFrame) -> str:
@@ -192,6 +188,7 @@ def decode_image(path: Path, size: int | None = None) -> np.ndarray:
     An unreadable, undecodable or truncated (JPEG without its end-of-image marker) file raises
     :class:`InputError` naming it.
     """
+    from afford.imagery.base import decode_bgr
     from afford.imagery.local import jpeg_end
 
     try:
@@ -200,7 +197,7 @@ def decode_image(path: Path, size: int | None = None) -> np.ndarray:
         raise InputError(f"cannot read image: {e.strerror or e}", path=path) from None
     if data[:2] == b"\xff\xd8" and jpeg_end(data) is None:  # OpenCV fills a cut-short JPEG with grey, silently
         raise InputError("truncated or not a JPEG: no end-of-image marker", path=path)
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    bgr = decode_bgr(data)
     if bgr is None:
         raise InputError("cannot decode image", path=path)
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)
@@ -228,7 +225,7 @@ class ImageCache:
         then be the same for all images.
     cache_dir
         Where the memmap lives; default ``dataset_dir/.cache``, or ``~/.cache/afford`` when the dataset
-        folder is read-only.
+        folder is read-only; for a split copy (``afford split --into``), its dataset's.
     workers
         Decoding threads (OpenCV releases the GIL); default: the CPU count.
     progress
@@ -321,6 +318,11 @@ def _exclusive(lock_path: Path):
 
 
 def _cache_dir(root: Path, cache_dir: str | Path | None) -> Path:
+    images = root / "images"
+    if cache_dir is None and images.is_symlink() and images.resolve().parent != root.resolve():
+        # a split copy (afford split --into) links the dataset's images: its cache key is the dataset's
+        # (same dataset.json, images and ok rows), so K folds share one cache instead of decoding K times
+        return _cache_dir(images.resolve().parent, None)
     if cache_dir is not None:
         path = Path(cache_dir)
     elif os.access(root, os.W_OK):

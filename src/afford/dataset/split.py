@@ -25,8 +25,8 @@ import shapely
 
 from afford._errors import DataNotFoundError, InputError
 from afford._io import atomic_path, check_out_dir, remove_stale_temps, write_json_atomic
-from afford.dataset.reader import read_parquet_file
-from afford.geo import LocalFrame
+from afford.dataset.reader import read_parquet_file, views_hash
+from afford.geo import LocalFrame, geodesic_distance_m
 
 SplitBy = Literal["longitude", "latitude", "block", "random"]
 _PRIORITY = {"train": 0, "val": 1, "test": 2}
@@ -108,12 +108,13 @@ def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitC
     lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
     n = len(lat)
     if n == 0:
-        return np.array([], dtype=object)
+        raise InputError("no panorama to split")
     frame = LocalFrame.around(lat, lon)
     x, y = frame.to_xy(lat, lon)
+    near = _Near(x, y, lat, lon, frame)
     rng = np.random.default_rng(config.seed)
     if config.folds:
-        return _check_sides(_apply_buffer(sides := _fold_sides(x, y, config, rng), x, y, config.buffer_m), sides, config)
+        return _check_sides(_apply_buffer(sides := _fold_sides(x, y, config, rng), near, config.buffer_m), sides, config)
     n_test, n_val = int(round(config.test_fraction * n)), int(round(config.val_fraction * n))
     if config.by in ("longitude", "latitude"):
         key = x if config.by == "longitude" else y
@@ -122,13 +123,13 @@ def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitC
         bx, by = np.floor(x / config.block_m).astype(np.int64), np.floor(y / config.block_m).astype(np.int64)
         _, block = np.unique(np.stack([bx, by], axis=1), axis=0, return_inverse=True)
         sides = _whole_blocks(block.ravel(), rng, n_test, n_val, config.block_m)
-        return _check_sides(_apply_buffer(sides, x, y, config.buffer_m), sides, config)
+        return _check_sides(_apply_buffer(sides, near, config.buffer_m), sides, config)
     else:
         order = rng.permutation(n)
     split = np.full(n, "train", dtype=object)
     split[order[:n_test]] = "test"
     split[order[n_test : n_test + n_val]] = "val"
-    return _check_sides(_apply_buffer(split, x, y, config.buffer_m), split, config)
+    return _check_sides(_apply_buffer(split, near, config.buffer_m), split, config)
 
 
 def _check_sides(out: np.ndarray, before: np.ndarray, config: SplitConfig) -> np.ndarray:
@@ -225,14 +226,39 @@ def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_va
     return names[part]
 
 
-def _apply_buffer(split: np.ndarray, x: np.ndarray, y: np.ndarray, buffer_m: float) -> np.ndarray:
-    """``split`` with the lower-priority panorama of every pair closer than ``buffer_m`` on two sides
-    set to ``"buffer"``; panoramas already in the buffer take part in no pair."""
+@dataclass(frozen=True)
+class _Near:
+    """Panoramas' frame positions and their true positions, for pairs within a distance in true metres."""
+
+    x: np.ndarray
+    y: np.ndarray
+    lat: np.ndarray
+    lon: np.ndarray
+    frame: LocalFrame
+
+    def pairs_within(self, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Index pairs ``(a, b)`` (both orders, and each with itself) whose geodesic distance is at most ``distance_m``.
+
+        The frame reads distances long away from its central meridian (5 % across a continent), so
+        candidates are found within ``distance_m`` times its largest stretch here, then measured on
+        the ellipsoid.
+        """
+        _, stretch = self.frame.worst_scale_error(self.lat, self.lon, self.x)
+        pts = shapely.points(np.column_stack([self.x, self.y]))
+        a, b = shapely.STRtree(pts).query(pts, predicate="dwithin", distance=distance_m * (1.0 + stretch) * (1 + 1e-9))
+        if stretch > 1e-6:  # beyond rounding: keep the pairs truly within distance_m
+            keep = geodesic_distance_m(self.lat[a], self.lon[a], self.lat[b], self.lon[b]) <= distance_m
+            a, b = a[keep], b[keep]
+        return a, b
+
+
+def _apply_buffer(split: np.ndarray, near: _Near, buffer_m: float) -> np.ndarray:
+    """``split`` with the lower-priority panorama of every pair closer than ``buffer_m`` (true metres) on
+    two sides set to ``"buffer"``; panoramas already in the buffer take part in no pair."""
     if buffer_m <= 0:
         return split
     out = split.copy()
-    tree = shapely.STRtree(shapely.points(np.column_stack([x, y])))
-    a, b = tree.query(shapely.points(np.column_stack([x, y])), predicate="dwithin", distance=buffer_m)
+    a, b = near.pairs_within(buffer_m)
     prio = np.array([_PRIORITY.get(s, -1) for s in split], dtype=np.int64)
     cross = (a < b) & (split[a] != split[b]) & (prio[a] >= 0) & (prio[b] >= 0)
     lower = np.where(prio[a[cross]] < prio[b[cross]], a[cross], b[cross])
@@ -258,13 +284,15 @@ def assign_splits_like(lat: np.ndarray, lon: np.ndarray, ref_lat: np.ndarray, re
         return np.array([], dtype=object)
     if len(ref_lat) == 0:
         raise InputError("the reference dataset has no panoramas to take sides from")
-    frame = LocalFrame.around(np.concatenate([lat, ref_lat]), np.concatenate([lon, ref_lon]))
+    all_lat, all_lon = np.concatenate([lat, ref_lat]), np.concatenate([lon, ref_lon])
+    frame = LocalFrame.around(all_lat, all_lon)
     x, y = frame.to_xy(lat, lon)
     rx, ry = frame.to_xy(ref_lat, ref_lon)
     tree = shapely.STRtree(shapely.points(np.column_stack([rx, ry])))
     _, nearest = tree.query_nearest(shapely.points(np.column_stack([x, y])), all_matches=False)
     sides = ref_split[nearest]
-    both = _apply_buffer(np.concatenate([sides, ref_split]), np.concatenate([x, rx]), np.concatenate([y, ry]), buffer_m)
+    near = _Near(np.concatenate([x, rx]), np.concatenate([y, ry]), all_lat, all_lon, frame)
+    both = _apply_buffer(np.concatenate([sides, ref_split]), near, buffer_m)
     out = both[: len(lat)]
     if not (out == "train").any():
         raise InputError(f"no panorama is nearest to a reference train panorama (beyond {buffer_m:g} m of the other sides)")
@@ -302,10 +330,14 @@ def _read_panoramas(root: Path, *, need_split: bool = False) -> tuple[Path, pd.D
     if no_id.any():
         raise InputError(f"{int(no_id.sum())} row(s) have no pano_id (first: row {int(np.flatnonzero(no_id)[0])})", path=path)
     panos = views.groupby("pano_id", sort=True)[["lat", "lon", *(("split",) if need_split else ())]].first()
+    for col in ("lat", "lon"):  # text that is no number reads as missing, and is reported so
+        panos[col] = pd.to_numeric(panos[col], errors="coerce")
     bad = ~(np.isfinite(panos["lat"].to_numpy(np.float64, na_value=np.nan))
             & np.isfinite(panos["lon"].to_numpy(np.float64, na_value=np.nan)))
     if bad.any():
         raise InputError(f"{int(bad.sum())} panorama(s) have no finite lat/lon (first: {panos.index[bad][0]})", path=path)
+    if panos.empty:
+        raise InputError("no panorama to split (views.parquet has no rows)", path=path)
     return path, views, panos
 
 
@@ -320,7 +352,9 @@ def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, 
         "views": {k: int(v) for k, v in views["split"].value_counts().sort_index().items()},
         "shared_ways": _shared_ways(views),
     }
-    write_json_atomic(root / "split.json", {"config": config, "counts": counts})
+    # the views it describes: a kill between the two writes leaves an old split.json that no longer
+    # matches, which read_split_config then ignores
+    write_json_atomic(root / "split.json", {"config": config, "counts": counts, "views_sha256": views_hash(root)})
     return json.loads(json.dumps(counts))
 
 
@@ -382,10 +416,19 @@ def _light_copy(root: Path, into: Path) -> Path:
 
 
 def read_split_config(path: Path) -> dict | None:
-    """The ``config`` of a ``split.json``; a corrupt one is an :class:`InputError` naming it."""
+    """The ``config`` of a ``split.json``; a corrupt one is an :class:`InputError` naming it.
+
+    ``None`` when it records another ``views.parquet`` than the one beside it (a re-split cut short
+    between its two writes, or a views table replaced since): it describes another split.
+    """
     try:
-        return json.loads(path.read_text(encoding="utf-8"))["config"]
-    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
+        record = json.loads(path.read_text(encoding="utf-8"))
+        config = record["config"]
+        sha = record.get("views_sha256")
+        if sha is not None and (path.parent / "views.parquet").is_file() and sha != views_hash(path.parent):
+            return None
+        return config
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError) as exc:
         why = f"{type(exc).__name__}: {exc}"
         raise InputError(f"corrupt split.json ({why}); split that dataset again",
                          path=path) from None

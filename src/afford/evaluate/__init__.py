@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_open, atomic_path, write_json_atomic
+from afford._io import atomic_open, atomic_path, sha256_file, write_json_atomic
 from afford.evaluate.crossval import pool_folds
 from afford.evaluate.metrics import (
     ACCURACY_METRIC,
@@ -112,15 +112,6 @@ class EvaluateConfig:
 
 
 # --------------------------------------------------------------------------- inputs
-
-
-def sha256_file(path: Path, *, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file, streamed."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _select_split(views: pd.DataFrame, dataset: Path, split: str) -> pd.DataFrame:

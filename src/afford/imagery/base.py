@@ -119,3 +119,20 @@ def blank_fraction(image: np.ndarray, *, threshold: int = 8) -> float:
 def is_blank_or_partial(image: np.ndarray, *, max_blank_fraction: float = 0.1) -> bool:
     """True if more than ``max_blank_fraction`` of rows or columns are black (a failed stitch)."""
     return blank_fraction(image) > max_blank_fraction
+
+
+def decode_bgr(data: bytes) -> np.ndarray | None:
+    """OpenCV's BGR decoding of image bytes, or ``None`` where they do not decode.
+
+    ``None`` also for no bytes and for a header that claims more pixels than OpenCV decodes (over
+    2^30, say a corrupt 64000x32000 header), where ``cv2.imdecode`` raises instead of returning
+    ``None``: every caller then rejects the file as it rejects any corrupt one.
+    """
+    import cv2
+
+    if not data:
+        return None
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        return None

@@ -67,6 +67,7 @@ from afford.imagery.base import (
     Panorama,
     check_equirect,
     check_pano_id,
+    decode_bgr,
     is_blank_or_partial,
 )
 
@@ -508,8 +509,7 @@ def check_jpeg(data: bytes, pano: Panorama, *, where: str) -> np.ndarray:
     ImageRejected
         With reason ``corrupt_image``, ``bad_shape`` or ``blank_or_partial``.
     """
-    buf = np.frombuffer(data, dtype=np.uint8)
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    bgr = decode_bgr(bytes(data))
     if bgr is None:
         raise ImageRejected(f"corrupt_image: {where} is not a decodable image")
     image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

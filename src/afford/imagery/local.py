@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 
 from afford._errors import DataNotFoundError, InputError
-from afford.imagery.base import PanoLink, Panorama, check_equirect, check_pano_id
+from afford.imagery.base import PanoLink, Panorama, check_equirect, check_pano_id, decode_bgr
 
 log = logging.getLogger(__name__)
 
@@ -135,8 +135,7 @@ def read_panorama_image(path: str | Path) -> np.ndarray:
         raise InputError(f"cannot read panorama image: {exc.strerror or exc}", path=path) from None
     if data[:2] == b"\xff\xd8" and jpeg_end(data) is None:
         raise InputError("truncated JPEG (the data ends before its end-of-image marker)", path=path)
-    # OpenCV raises (not returns None) on an empty buffer: a 0-byte file is corrupt like any other
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    bgr = decode_bgr(data)  # None for a 0-byte file and an oversized header too: corrupt like any other
     if bgr is None:
         raise InputError("not a decodable image (corrupt or unsupported format)", path=path)
     return check_equirect(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), where=str(path))

@@ -50,7 +50,13 @@ import numpy as np
 from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
 from afford._http import HttpClient, HttpConfig
 from afford.geo import check_bbox, lon_width_deg, parse_bbox, split_at_antimeridian
-from afford.imagery.base import Panorama, check_equirect, check_pano_id, is_blank_or_partial
+from afford.imagery.base import (
+    Panorama,
+    check_equirect,
+    check_pano_id,
+    decode_bgr,
+    is_blank_or_partial,
+)
 from afford.imagery.crawl import CrawlState, ImageRejected
 
 log = logging.getLogger(__name__)
@@ -517,7 +523,7 @@ class MapillarySource:
     def _load_checked(self, pano: Panorama) -> np.ndarray:
         where = f"Mapillary image {pano.pano_id}"
         data = self.fetch_jpeg(pano)
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+        bgr = decode_bgr(data)
         if bgr is None:
             raise InputError("thumbnail does not decode as an image", path=where)
         image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

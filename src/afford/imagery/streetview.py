@@ -30,7 +30,6 @@ from functools import partial
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
-import cv2
 import numpy as np
 
 from afford._errors import AuthError, InputError, NetworkError
@@ -40,6 +39,7 @@ from afford.imagery.base import (
     Panorama,
     check_equirect,
     check_pano_id,
+    decode_bgr,
     is_blank_or_partial,
 )
 from afford.imagery.crawl import ImageRejected, encode_jpeg, iter_bfs
@@ -304,7 +304,7 @@ class StreetViewSource:
 
         with ThreadPoolExecutor(max_workers=min(self.config.tile_workers, len(tiles))) as pool:
             for x, y, data in pool.map(fetch, tiles):
-                bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+                bgr = decode_bgr(data)
                 if bgr is None:
                     raise ImageRejected(f"corrupt_tile: tile x={x} y={y} of {pano.pano_id} does not decode")
                 y0, x0 = y * tile_h, x * tile_w

@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path, check_out_file, remove_stale_temps
+from afford._io import atomic_path, check_out_file, remove_stale_temps, sha256_file
 
 REQUIRED_VIEW_COLUMNS = ("view_id", "lat", "lon", "heading_deg")
 OPTIONAL_VIEW_COLUMNS = ("travel_heading_deg",)
@@ -166,7 +166,7 @@ def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | 
             labels.to_csv(tmp, index=False, float_format="%.2f", na_rep="")
             if config is not None:
                 with atomic_path(_config_path(path)) as ctmp:
-                    stamped = {**config, "labels_sha256": _sha256(tmp)}
+                    stamped = {**config, "labels_sha256": sha256_file(tmp)}
                     ctmp.write_text(json.dumps(stamped, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     else:
         table = pa.Table.from_pandas(labels, preserve_index=False)
@@ -205,7 +205,7 @@ def read_label_config(path: str | Path) -> dict:
     if not config_path.is_file():
         raise DataNotFoundError(f"no {config_path.name} beside the labels", path=path)
     config = _config_object(config_path.read_bytes(), config_path)
-    if config.get("labels_sha256") != _sha256(path):
+    if config.get("labels_sha256") != sha256_file(path):
         raise InputError(f"does not match {config_path.name} (another write, or one cut short): "
                          "run afford label again", path=path)
     return config
@@ -225,8 +225,3 @@ def _config_path(path: Path) -> Path:
     return path.with_name(path.name + ".config.json")
 
 
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
