@@ -406,7 +406,10 @@ def _task_figures(
         order = np.argsort(err, kind="stable")
         panos = rows["pano_id"].astype(str).to_numpy() if "pano_id" in rows.columns else None
         grid = []
-        for label, idx in (("best", _distinct(order, panos, k)), ("worst", _distinct(order[::-1], panos, k))):
+        # each row from its own half of the views (k <= half): with few panoramas, one view per panorama
+        # walked deep into the order and the worst view could show in the best row too
+        halves = (("best", order[: (len(order) + 1) // 2]), ("worst", order[::-1][: len(order) // 2]))
+        for label, idx in ((label, _distinct(pool, panos, k)) for label, pool in halves):
             items = []
             for i in idx:
                 image = read_image_chw(dataset / str(rows["image"].iloc[i])).transpose(1, 2, 0)

@@ -378,6 +378,10 @@ def kitti_heading_study(run: Any, drive: KittiDrive, *, config: KittiHeadingConf
         summary["tracking"] = _tracking(pred_change, car_change) | {
             "rate_rmse_deg_s": float(np.sqrt(np.mean((frames["pred_rate_deg_s"] - frames["yaw_rate_deg_s"]) ** 2))),
         }
+    elif len(frames) < 3:
+        summary["tracking_note"] = (
+            f"only {len(frames)} frame(s) ({summary['duration_s']:.2f} s, the car turning {turn:.2f} deg): tracking "
+            "needs at least 3; run the study on more frames")
     else:
         summary["tracking_note"] = (
             f"the car turns by {turn:.2f} deg over these {len(frames)} frames ({summary['duration_s']:.2f} s), below "
