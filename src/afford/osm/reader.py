@@ -8,7 +8,9 @@ lie outside a clipped extract are dropped; where that leaves a gap inside a road
 the road is split there into pieces that keep its id (never joined across the
 gap by a straight line); a way or piece left with fewer than two nodes is
 dropped too. A way id given twice is read once (the first; with ``highways`` or ``bbox``, the first
-copy they keep: libosmium's filter drops the others unseen).
+copy they keep: libosmium's filter drops the others unseen). Ways keep their order in the file, also
+where a way's nodes come after it (a second pass over the nodes fills them in). Deleted objects
+(``visible="false"``) are not read.
 """
 
 from __future__ import annotations
@@ -146,10 +148,14 @@ class _WayCollector:
         self.node_ids: list[int] = []
         self.lat: list[float] = []
         self.lon: list[float] = []
+        self.seq: list[int] = []  # each piece's place in the file: ways added late are put back there
         self._seen: set[int] = set()
 
-    def add(self, way_id: int, tags: dict[str, str], nodes: list[tuple[int, float, float] | None]) -> None:
-        """Add one way; ``nodes`` are ``(id, lat, lon)`` in way order, ``None`` for one the file lacks."""
+    def add(self, way_id: int, tags: dict[str, str], nodes: list[tuple[int, float, float] | None],
+            seq: int | None = None) -> None:
+        """Add one way; ``nodes`` are ``(id, lat, lon)`` in way order, ``None`` for one the file lacks.
+
+        ``seq``: the way's place among the file's ways (default: after every way added so far)."""
         # A way given twice (merged or overlapping extracts, concatenated answers) is kept once: twice,
         # every node would be shared and each road would turn into a chain of junctions.
         if way_id in self._seen:
@@ -162,11 +168,13 @@ class _WayCollector:
                     runs.append([])
             elif not runs[-1] or runs[-1][-1][0] != node[0]:
                 runs[-1].append(node)
+        seq = (self.seq[-1] + 1 if self.seq else 0) if seq is None else seq
         for run in runs:
             if len(run) >= 2:
-                self._append(way_id, tags, run)
+                self._append(way_id, tags, run, seq)
 
-    def _append(self, way_id: int, tags: dict[str, str], kept: list[tuple[int, float, float]]) -> None:
+    def _append(self, way_id: int, tags: dict[str, str], kept: list[tuple[int, float, float]], seq: int) -> None:
+        self.seq.append(seq)
         self.ids.append(way_id)
         self.tags.append(tags)
         self.lengths.append(len(kept))
@@ -176,14 +184,24 @@ class _WayCollector:
         self.lon.extend(lon)
 
     def freeze(self) -> OsmWays:
-        return OsmWays(
+        """The ways in file order (pieces of one way in way order)."""
+        lengths = np.asarray(self.lengths, dtype=np.int64)
+        ways = OsmWays(
             ids=np.asarray(self.ids, dtype=np.int64),
             tags=self.tags,
-            offsets=np.concatenate([[0], np.cumsum(self.lengths, dtype=np.int64)]).astype(np.int64),
+            offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
             node_ids=np.asarray(self.node_ids, dtype=np.int64),
             lat=np.asarray(self.lat, dtype=np.float64),
             lon=np.asarray(self.lon, dtype=np.float64),
         )
+        seq = np.asarray(self.seq, dtype=np.int64)
+        if len(seq) < 2 or (np.diff(seq) >= 0).all():
+            return ways
+        order = np.argsort(seq, kind="stable")
+        nodes = np.concatenate([np.arange(ways.offsets[i], ways.offsets[i + 1]) for i in order])
+        return OsmWays(ids=ways.ids[order], tags=[ways.tags[i] for i in order],
+                       offsets=np.concatenate([[0], np.cumsum(lengths[order])]).astype(np.int64),
+                       node_ids=ways.node_ids[nodes], lat=ways.lat[nodes], lon=ways.lon[nodes])
 
 
 @dataclass(frozen=True)
@@ -279,9 +297,14 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
     if path.stat().st_size == 0:
         raise InputError("file is empty", path=path)
     roads, buildings = _WayCollector(split_gaps=True), _WayCollector()
-    # libosmium's node location index holds positive ids only; files edited in JOSM (and many
-    # hand-made test maps) give unsaved objects negative ids: those ways wait for a second pass.
-    waiting: list[tuple[str, int, dict[str, str], list[int]]] = []
+    # A way some of whose nodes have no position waits for a second pass over the nodes it needs:
+    # libosmium's location index knows only the nodes read before the way (a file listing ways first,
+    # as overpass turbo's "out body; >; out skel qt;" does, or two clipped extracts concatenated) and
+    # positive ids only (files edited in JOSM give unsaved objects negative ids). Ways keep their file
+    # order (``seq``), and the first copy of a way given twice wins.
+    waiting: list[tuple[int, str, int, dict[str, str], list[int]]] = []
+    met: set[int] = set()
+    seq = 0
     # Tags cross into Python slowly (about 20 us a way): unwanted ways are dropped before that, by
     # libosmium where a filter can say it (TagFilter takes key=value pairs only, so not "building=*").
     if wanted.highways is not None and not wanted.highways and not wanted.buildings:
@@ -301,14 +324,18 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
             .with_filter(keep)
         )
         for way in processor:
+            if way.deleted:  # visible="false" in a history file or an API answer: not on the map
+                continue
             if wanted.highways is not None and (hw := way.tags.get("highway")) is not None and hw not in wanted.highways:
+                continue
+            if way.id in met:
                 continue
             if wkb is not None and not _may_touch(wanted, wkb, way):
                 continue
             refs = way.nodes
             nodes = [(n.ref, loc.lat, loc.lon) if (loc := n.location).valid() else None for n in refs]
-            negative = None in nodes and any(n.ref < 0 for n in refs)  # one pass unless some lack a position
-            if not negative and not wanted.touches_bbox(nodes):  # before the tags: most of a country is outside
+            missing = None in nodes  # one pass unless some lack a position
+            if not missing and not wanted.touches_bbox(nodes):  # before the tags: most of a country is outside
                 continue
             # interned: keys and most values repeat from way to way (a quarter of the memory of a country's roads)
             tags = {intern(t.k): intern(t.v) for t in way.tags}
@@ -316,16 +343,18 @@ def _read_with_osmium(path: Path, wanted: _Wanted) -> OsmData:
             kind = wanted.kind(tags, closed)
             if kind is None:
                 continue
-            if negative:
-                waiting.append((kind, way.id, tags, [n.ref for n in refs]))
-                continue
-            (roads if kind == "road" else buildings).add(way.id, tags, nodes)
+            met.add(way.id)
+            if missing:
+                waiting.append((seq, kind, way.id, tags, [n.ref for n in refs]))
+            else:
+                (roads if kind == "road" else buildings).add(way.id, tags, nodes, seq)
+            seq += 1
         if waiting:
             coords = _node_coords(path, {r for *_, refs in waiting for r in refs})
-            for kind, way_id, tags, refs in waiting:
+            for way_seq, kind, way_id, tags, refs in waiting:
                 nodes = [(r, *coords[r]) if r in coords else None for r in refs]
-                if wanted.touches_bbox(nodes):
-                    (roads if kind == "road" else buildings).add(way_id, tags, nodes)
+                if wanted.touches_bbox(nodes):  # a node the file lacks stays None: the road is split there
+                    (roads if kind == "road" else buildings).add(way_id, tags, nodes, way_seq)
     except RuntimeError as exc:  # pyosmium reports every parse failure as RuntimeError
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"cannot read OSM data (truncated or corrupt?): {message}", path=path) from None
@@ -357,8 +386,11 @@ def _node_coords(path: Path, wanted: set[int]) -> dict[int, tuple[float, float]]
     import osmium
 
     coords: dict[int, tuple[float, float]] = {}
-    for node in osmium.FileProcessor(str(path), osmium.osm.NODE):
-        if node.id in wanted and node.location.valid():
+    nodes = osmium.FileProcessor(str(path), osmium.osm.NODE)
+    if min(wanted, default=0) >= 0:  # the others never reach Python (IdFilter takes no negative id)
+        nodes = nodes.with_filter(osmium.filter.IdFilter(sorted(wanted)))
+    for node in nodes:
+        if node.id in wanted and node.location.valid() and not node.deleted:
             coords[node.id] = (node.location.lat, node.location.lon)
     return coords
 
@@ -389,6 +421,14 @@ def _latlon(lat: float, lon: float) -> tuple[float, float]:
     return lat_f, lon_f
 
 
+def _osm_id(value: object) -> int:
+    """An element id or node ref as an int; ``ValueError`` beyond int64, where OSM ids (and the arrays) end."""
+    v = int(value)  # type: ignore[call-overload]
+    if not -(2**63) <= v < 2**63:
+        raise ValueError(f"id {value!r} does not fit in 64 bits")
+    return v
+
+
 def overpass_to_osmdata(doc: object, *, path: Path | None = None, _wanted: _Wanted = _Wanted()) -> OsmData:
     """Convert a parsed Overpass JSON answer (``out;`` or ``out geom;``) to :class:`OsmData`."""
     if not isinstance(doc, dict) or not isinstance(doc.get("elements"), list):
@@ -401,7 +441,7 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None, _wanted: _Want
     for index, el in enumerate(elements):
         if isinstance(el, dict) and el.get("type") == "node" and "lat" in el and "lon" in el:
             try:
-                coords[int(el["id"])] = _latlon(el["lat"], el["lon"])
+                coords[_osm_id(el["id"])] = _latlon(el["lat"], el["lon"])
             except (KeyError, TypeError, ValueError) as exc:
                 raise InputError(f"malformed node element #{index} ({exc!r})", path=path) from None
     roads, buildings = _WayCollector(split_gaps=True), _WayCollector()
@@ -413,14 +453,14 @@ def overpass_to_osmdata(doc: object, *, path: Path | None = None, _wanted: _Want
             if not isinstance(raw_tags, dict):
                 raise TypeError(f"'tags' is a {type(raw_tags).__name__}, not an object")
             tags = {intern(str(k)): intern(str(v)) for k, v in raw_tags.items()}
-            refs = [int(r) for r in el.get("nodes", [])]
+            refs = [_osm_id(r) for r in el.get("nodes", [])]
             geometry = el.get("geometry")
             if geometry and len(geometry) == len(refs):
                 nodes = [None if g is None else (r, *_latlon(g["lat"], g["lon"]))
                          for r, g in zip(refs, geometry, strict=True)]
             else:
                 nodes = [(r, *coords[r]) if r in coords else None for r in refs]
-            way_id = int(el["id"])
+            way_id = _osm_id(el["id"])
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"malformed way element #{index} ({exc!r})", path=path) from None
         closed = len(refs) > 2 and refs[0] == refs[-1]
