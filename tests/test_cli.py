@@ -158,8 +158,8 @@ def test_study_and_render_sheet_refuse_an_out_below_a_file_before_the_work(comma
 
 
 @pytest.mark.parametrize(("option", "value", "need"), [
-    ("--sigmas", "0,nan", "finite and >= 0"), ("--sigmas", "inf", "finite and >= 0"),
-    ("--sigmas", "0,-1", "finite and >= 0"), ("--yaw-offsets", "0,nan", "finite"),
+    ("--sigmas", "0,nan", "finite and >= 0 and <= 1000"), ("--sigmas", "inf", "finite and >= 0 and <= 1000"),
+    ("--sigmas", "0,-1", "finite and >= 0 and <= 1000"), ("--yaw-offsets", "0,nan", "finite"),
 ])
 def test_gps_noise_refuses_sigmas_and_yaws_it_cannot_use(option, value, need, tmp_path, capsys):
     # A NaN or inf sigma (or a NaN yaw) was blamed on the poses ("view 0 (row 0) has lat nan, lon nan,

@@ -119,26 +119,54 @@ def file_above(path: str | Path) -> Path | None:
     return None
 
 
-def check_out_dir(out: str | Path, *, option: str = "--out") -> Path:
+def _check_writable(out: Path, option: str) -> None:
+    """:class:`InputError` when nothing can be written at ``out``: its nearest existing folder (``out`` itself
+    if it is one) does not let this user create files (a read-only mount, another user's folder)."""
+    here = out if out.is_dir() else next((p for p in out.parents if p.exists()), None)
+    if here is not None and not os.access(here, os.W_OK | os.X_OK):
+        raise InputError(f"{option}: cannot write in {here} (permission denied or a read-only file system)", path=out)
+
+
+def _check_not_input(out: Path, inputs: Iterable[str | Path], option: str) -> None:
+    """:class:`InputError` when ``out`` is one of the command's ``inputs`` (it would be written over)."""
+    for given in inputs:
+        given = Path(given)
+        try:
+            same = out.exists() and given.exists() and os.path.samefile(out, given)
+        except OSError:
+            same = False
+        if same or out.resolve() == given.resolve():
+            raise InputError(f"{option} is an input of this command ({given}); writing it would destroy that input",
+                             path=out)
+
+
+def check_out_dir(out: str | Path, *, option: str = "--out", inputs: Iterable[str | Path] = ()) -> Path:
     """``out`` as a Path, or :class:`InputError` (naming ``option``) when it, or the nearest existing path
-    above it, is a file (so it cannot become a folder); cheap, so callers check before any work."""
+    above it, is a file (so it cannot become a folder), nothing can be written there, or it is one of
+    ``inputs``; cheap, so callers check before any work."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"{option} names a file, not a folder", path=out)
     if (blocker := file_above(out)) is not None:
         raise InputError(f"{option} cannot be created below {blocker}: it is a file, not a folder", path=out)
+    _check_not_input(out, inputs, option)
+    _check_writable(out, option)
     return out
 
 
-def check_out_file(out: str | Path, *, option: str = "--out", give: str = "the file to write") -> Path:
+def check_out_file(out: str | Path, *, option: str = "--out", give: str = "the file to write",
+                   inputs: Iterable[str | Path] = ()) -> Path:
     """``out`` as a Path, or :class:`InputError` (naming ``option``, and ``give`` as what to name
-    instead of a folder) when it is an existing folder or the nearest existing path above it is a
-    file (so the file cannot be written); cheap, so callers check before any work."""
+    instead of a folder) when it is an existing folder, the nearest existing path above it is a
+    file (so the file cannot be written), nothing can be written there, or it is one of ``inputs``
+    (it would be written over); cheap, so callers check before any work."""
     out = Path(out)
     if out.is_dir():
         raise InputError(f"{option} names a folder; give {give}", path=out)
     if (blocker := file_above(out)) is not None:
         raise InputError(f"{option} cannot be created below {blocker}: it is a file, not a folder", path=out)
+    _check_not_input(out, inputs, option)
+    _check_writable(out, option)
     return out
 
 

@@ -8,6 +8,7 @@ keep their traceback.
 
 from __future__ import annotations
 
+import errno
 import sys
 
 import typer
@@ -75,7 +76,18 @@ def main(argv: list[str] | None = None) -> int:
     except AffordError as exc:
         print(f"afford: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        # the system refused a file (no permission, a read-only or full disk): the user's to fix, so one
+        # line naming it, as for bad input; an OSError without a file name stays a bug with a traceback
+        if exc.filename is None or not isinstance(exc, _USER_OS_ERRORS) and exc.errno not in _USER_ERRNOS:
+            raise
+        print(f"afford: error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     return 0
+
+
+_USER_OS_ERRORS = (PermissionError, FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError)
+_USER_ERRNOS = frozenset({errno.EROFS, errno.ENOSPC, errno.EDQUOT})
 
 
 def _caused_by_interrupt(exc: BaseException) -> bool:

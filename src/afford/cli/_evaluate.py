@@ -89,7 +89,7 @@ def register(app: typer.Typer) -> None:
         from afford.train import check_run_dir, load_run
 
         check_run_dir(run)
-        check_export_args(onnx, opset=opset, tolerance=tolerance)  # before the (slow) load and export
+        check_export_args(onnx, opset=opset, tolerance=tolerance, run_dir=run)  # before the (slow) load and export
         check = export_onnx(load_run(run, which=which), onnx, opset=opset, tolerance=tolerance)
         Console(stderr=True).print(
             f"wrote {onnx}: input {check['input']}, outputs {', '.join(check['outputs'])}; onnxruntime vs PyTorch "

@@ -38,7 +38,7 @@ def register(app: typer.Typer) -> None:
         from afford.label.regions import TILE_MARGIN_M
         from afford.osm import RoadConfig, read_osm
 
-        check_table_path(out)  # before any work: a bad --out must not cost a whole labelling run
+        check_table_path(out, inputs=(views, osm))  # before any work: a bad --out must not cost a whole labelling run
         console = Console(stderr=True)
         table = read_view_table(views)
         cfg = LabelConfig()

@@ -22,8 +22,8 @@ def _map_path(osm: str) -> Path:
     return path
 
 
-def _floats(text: str, what: str, *, minimum: float | None = None) -> list[float]:
-    """Comma-separated finite numbers (each >= ``minimum`` when given), or :class:`InputError`."""
+def _floats(text: str, what: str, *, minimum: float | None = None, maximum: float | None = None) -> list[float]:
+    """Comma-separated finite numbers (each within ``minimum``, ``maximum`` when given), or :class:`InputError`."""
     import math
 
     from afford._errors import InputError
@@ -34,8 +34,9 @@ def _floats(text: str, what: str, *, minimum: float | None = None) -> list[float
         raise InputError(f"{what} must be comma-separated numbers, got {text!r}") from None
     if not values:
         raise InputError(f"{what} is empty")
-    if not all(math.isfinite(v) and (minimum is None or v >= minimum) for v in values):
-        need = "finite" if minimum is None else f"finite and >= {minimum:g}"
+    if not all(math.isfinite(v) and (minimum is None or v >= minimum) and (maximum is None or v <= maximum)
+               for v in values):
+        need = "finite" + ("" if minimum is None else f" and >= {minimum:g}") + ("" if maximum is None else f" and <= {maximum:g}")
         raise InputError(f"{what} must be {need}, got {text!r}")
     return values
 
@@ -57,9 +58,12 @@ def gps_noise(
     whose noisy label equals it (a noisy unknown counts as different). Heading angle: mean |difference|,
     degrees; distance to intersection: mean |difference|, metres; both where both are known.
     """
+    import math
+
     from rich.console import Console
     from rich.table import Table
 
+    from afford._errors import InputError
     from afford._io import atomic_path, check_out_file
     from afford.label import AFFORDANCES
     from afford.osm import RoadNetwork
@@ -67,8 +71,13 @@ def gps_noise(
 
     console = Console(width=max(Console().width, 110))
     if out is not None:
-        check_out_file(out)  # before the study, not after it
-    sig = _floats(sigmas, "--sigmas", minimum=0.0)  # a negative sigma only mirrors the noise
+        check_out_file(out, inputs=(_map_path(osm),))  # before the study, not after it
+        if out.suffix.lower() != ".csv":
+            raise InputError("--out must end in .csv (the study's table)", path=out)
+    # a negative sigma only mirrors the noise; beyond 1 km a pose leaves its street (and its frame)
+    sig = _floats(sigmas, "--sigmas", minimum=0.0, maximum=1000.0)
+    if not math.isfinite(heading_per_m):
+        raise InputError(f"--heading-per-m must be finite, got {heading_per_m!r}")
     offs = _floats(yaw_offsets, "--yaw-offsets")
     path = _map_path(osm)
     with console.status(f"reading {path}"):
@@ -127,7 +136,9 @@ def register(app: typer.Typer) -> None:
         if styles is None:
             raise InputError(f"--markings must be eu, us, fi or both, got {markings!r}")
         console = Console(stderr=True)
-        check_out_file(out)  # before rendering, not after it
+        # before rendering, not after it; the labels go beside the PNG as .json (an Overpass map's suffix)
+        for written in (out, out.with_suffix(".json")):
+            check_out_file(written, inputs=(_map_path(osm),))
         path = _map_path(osm)
         box = None if bbox is None else parse_bbox(bbox)
         with console.status(f"reading {path}"):

@@ -69,6 +69,8 @@ def contact_sheet(
     if split is not None:
         if "split" not in views.columns:
             raise InputError("no split column yet; run `afford split` first", path=path)
+        if split not in ("train", "val", "test", "buffer"):
+            raise InputError(f"--split must be train, val, test or buffer, got {split!r}", path=path)
         views = views[views["split"] == split]
     if view_ids is not None:
         views = views.set_index("view_id").loc[view_ids].reset_index()

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from afford._errors import InputError
-from afford._io import atomic_path, file_above
+from afford._io import atomic_path, check_out_file, file_above
 
 MIN_OPSET = 17
 
@@ -67,10 +67,12 @@ def max_opset() -> int:
         return 10**6
 
 
-def check_export_args(path: str | Path, *, opset: int = MIN_OPSET, tolerance: float = 1e-3) -> None:
+def check_export_args(path: str | Path, *, opset: int = MIN_OPSET, tolerance: float = 1e-3,
+                      run_dir: str | Path | None = None) -> None:
     """Raise :class:`InputError` for an opset outside ``[17, max_opset()]``, a tolerance that is not a
-    number >= 0, or an output path that cannot become a file (an existing folder, or below a file);
-    cheap, so callers check before loading a run."""
+    number >= 0, or an output path that cannot become a file (an existing folder, or below a file, or
+    not ``.onnx``, or a file of ``run_dir``: its checkpoint would be written over); cheap, so callers
+    check before loading a run."""
     if not tolerance >= 0:  # also NaN
         raise InputError(f"tolerance must be >= 0, got {tolerance:g}")
     top = max_opset()
@@ -81,6 +83,10 @@ def check_export_args(path: str | Path, *, opset: int = MIN_OPSET, tolerance: fl
         raise InputError("is a folder; give the .onnx file to write", path=path)
     if (blocker := file_above(path)) is not None:
         raise InputError(f"cannot write below {blocker}: it is a file, not a folder", path=path)
+    if path.suffix.lower() != ".onnx":
+        raise InputError("the ONNX file's name must end in .onnx", path=path)
+    run_files = [] if run_dir is None else [p for p in Path(run_dir).iterdir() if p.is_file()]
+    check_out_file(path, option="--onnx", give="the .onnx file to write", inputs=run_files)
 
 
 def _max_diff(name: str, a: np.ndarray, b: np.ndarray) -> float:

@@ -164,6 +164,9 @@ def _read_oxts(folder: Path) -> np.ndarray:
             raise InputError("OXTS record has a non-numeric value", path=f, line=1) from None
         if len(values) != len(OXTS_COLUMNS):
             raise InputError(f"OXTS record has {len(values)} values, expected {len(OXTS_COLUMNS)}", path=f, line=1)
+        bad = [name for name, v in zip(OXTS_COLUMNS, values, strict=True) if not np.isfinite(v)]
+        if bad:  # a NaN yaw would turn into "the car turns by nan deg" and a study.json that is not JSON
+            raise InputError(f"OXTS record has a non-finite {', '.join(bad[:3])}", path=f, line=1)
         rows.append(values)
     return np.array(rows, dtype=np.float64)
 

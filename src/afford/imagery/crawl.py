@@ -224,6 +224,10 @@ class CrawlState:
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise InputError("exists and is not a folder; a crawl writes a folder here, choose another --out",
                              path=self.out_dir)
+        if self.out_dir.is_dir() and not self.path.exists() and any(p.name != ".crawl.lock" for p in self.out_dir.iterdir()):
+            # a folder of panoramas made by hand or by another tool: its panoramas.csv would be replaced
+            raise InputError("exists and is not a crawl folder (it holds files no crawl wrote here); choose an "
+                             "empty or new --out", path=self.out_dir)
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -277,6 +281,12 @@ class CrawlState:
                 db.execute("INSERT INTO meta VALUES ('job', ?)", (json.dumps(self.job, sort_keys=True),))
         else:
             stored = json.loads(rows.get("job", "{}"))
+            if stored != self.job and db.execute(
+                    "SELECT (SELECT COUNT(*) FROM items) + (SELECT COUNT(*) FROM steps)").fetchone()[0] == 0:
+                # nothing was ever queued (a --near that found no panorama): the corrected command starts afresh
+                with self.transaction():
+                    db.execute("UPDATE meta SET value = ? WHERE key = 'job'", (json.dumps(self.job, sort_keys=True),))
+                stored = self.job
             if stored != self.job:
                 diff = sorted(k for k in set(stored) | set(self.job) if stored.get(k) != self.job.get(k))
                 detail = ", ".join(f"{k}: {stored.get(k)!r} then, {self.job.get(k)!r} now" for k in diff)

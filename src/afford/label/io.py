@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +33,16 @@ def _suffix(path: Path) -> str:
     return suffix
 
 
-def check_table_path(path: str | Path, *, option: str = "--out") -> Path:
+def check_table_path(path: str | Path, *, option: str = "--out", inputs: Iterable[str | Path] = ()) -> Path:
     """``path`` as a Path if a label table can be written there, else :class:`InputError`.
 
     Cheap (no writing), so a command checks its output before any work: a ``.csv`` or
-    ``.parquet`` name, not an existing folder, in a folder that exists or can be created.
+    ``.parquet`` name, not an existing folder, in a folder that exists or can be created, and none
+    of the command's ``inputs`` (its views table, its map).
     """
     path = Path(path)
     _suffix(path)
-    return check_out_file(path, option=option, give="a .csv or .parquet file")
+    return check_out_file(path, option=option, give="a .csv or .parquet file", inputs=inputs)
 
 
 def read_view_table(path: str | Path) -> pd.DataFrame:

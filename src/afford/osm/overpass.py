@@ -18,7 +18,7 @@ from pathlib import Path
 
 from afford._errors import InputError, NetworkError
 from afford._http import HttpClient, HttpConfig, _redact
-from afford._io import check_out_file, write_bytes_atomic
+from afford._io import check_out_dir, check_out_file, write_bytes_atomic
 from afford.geo import check_bbox, lon_width_deg, split_at_antimeridian
 from afford.osm.reader import overpass_to_osmdata
 
@@ -99,6 +99,7 @@ def fetch_overpass(
     if not out.name.lower().endswith((".json", ".json.gz")):
         raise InputError("output must end in .json or .json.gz", path=out)
     check_out_file(out, option="output", give="a .json or .json.gz file")  # before the download (minutes)
+    check_out_dir(cache_dir or default_cache_dir(), option="--cache-dir")
     query = overpass_query(bbox, server_timeout_s=config.server_timeout_s)
     cache_dir = cache_dir or default_cache_dir()
     cached = cache_dir / f"{hashlib.sha256((config.url + query).encode()).hexdigest()[:24]}.json.gz"
