@@ -224,9 +224,11 @@ class CrawlState:
         if self.out_dir.exists() and not self.out_dir.is_dir():
             raise InputError("exists and is not a folder; a crawl writes a folder here, choose another --out",
                              path=self.out_dir)
-        if self.out_dir.is_dir() and not self.path.exists() and any(p.name != ".crawl.lock" for p in self.out_dir.iterdir()):
-            # a folder of panoramas made by hand or by another tool: its panoramas.csv would be replaced
-            raise InputError("exists and is not a crawl folder (it holds files no crawl wrote here); choose an "
+        ours = (SIDECAR_FILE, PERSPECTIVE_SIDECAR_FILE, SUMMARY_FILE)  # what the crawl (re)writes whole
+        if not self.path.exists() and (found := [n for n in ours if (self.out_dir / n).exists()]):
+            # a folder of panoramas made by hand or by another tool (no crawl state): its sidecar would be
+            # replaced by the crawl's; images under panos/ alone are checked and reused, as before
+            raise InputError(f"holds a {found[0]} but no crawl state: not a folder a crawl wrote; choose an "
                              "empty or new --out", path=self.out_dir)
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
