@@ -17,7 +17,7 @@ from afford._errors import InputError
 
 WEATHERS: tuple[str, ...] = ("clear", "overcast", "fog", "dusk")
 MARKINGS: tuple[str, ...] = ("us", "eu", "fi")
-RENDERER_VERSION = 4  # bump when the same config would give different pixels
+RENDERER_VERSION = 5  # bump when the same config would give different pixels (5: headings near bends)
 
 
 @dataclass(frozen=True)
@@ -130,8 +130,19 @@ class SynthConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
                 problems.append(f"{name} must be in [0, 1], got {value!r}")
+        for name in ("frontage", "furniture"):
+            value = getattr(self, name)
+            if isinstance(value, bool | np.bool_):
+                object.__setattr__(self, name, bool(value))  # plain bool: to_dict goes to JSON
+            else:
+                problems.append(f"{name} must be true or false, got {value!r}")
         if problems:
             raise InputError("bad synth config: " + "; ".join(problems))
+        # float fields as floats: gps_sigma_m=0 and the spec's gps=0 are one config, and one panorama id
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type in ("float", float) and isinstance(value, int | float | np.floating | np.integer):
+                object.__setattr__(self, f.name, float(value))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able form, with the renderer version."""

@@ -172,6 +172,12 @@ def point_on_edge(network: RoadNetwork, edge: np.ndarray, along_m: np.ndarray, o
 
     ``u = along_m`` from the edge's start node, ``v = offset_v_m`` to the right of its node order.
     """
+    px, py, bearing, _ = _point_on_edge(network, edge, along_m, offset_v_m)
+    return px, py, bearing
+
+
+def _point_on_edge(network: RoadNetwork, edge: np.ndarray, along_m: np.ndarray, offset_v_m: np.ndarray):
+    """:func:`point_on_edge`, and the segment each point was placed from."""
     edge = np.asarray(edge, dtype=np.int64)
     along = np.asarray(along_m, dtype=np.float64)
     first = network.edge_seg_offsets[edge]
@@ -186,7 +192,25 @@ def point_on_edge(network: RoadNetwork, edge: np.ndarray, along_m: np.ndarray, o
     d = (b - a) / seg_len[:, None]
     px = a[:, 0] + t * (b[:, 0] - a[:, 0]) + offset_v_m * d[:, 1]
     py = a[:, 1] + t * (b[:, 1] - a[:, 1]) - offset_v_m * d[:, 0]
-    return px, py, network.seg_bearing_grid_deg[s]
+    return px, py, network.seg_bearing_grid_deg[s], s
+
+
+def _nearest_segment_bearing(network: RoadNetwork, edge: np.ndarray, x: np.ndarray, y: np.ndarray,
+                             own: np.ndarray) -> np.ndarray:
+    """Grid bearing of the segment of each point's edge nearest to it; its own segment ``own`` on a tie."""
+    first, last = network.edge_seg_offsets[edge], network.edge_seg_offsets[edge + 1]
+    counts = last - first
+    owner = np.repeat(np.arange(len(edge)), counts)
+    seg = np.repeat(first, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+    a, ab = network.seg_xy0[seg], network.seg_xy1[seg] - network.seg_xy0[seg]
+    len2 = np.einsum("ij,ij->i", ab, ab)
+    p = np.column_stack([x[owner], y[owner]]) - a
+    t = np.clip(np.einsum("ij,ij->i", p, ab) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)
+    dist = np.hypot(p[:, 0] - t * ab[:, 0], p[:, 1] - t * ab[:, 1])
+    dist = np.where(seg == own[owner], dist - 1e-9, dist)  # a tie keeps the point's own segment
+    order = np.lexsort((dist, owner))
+    nearest = seg[order][np.r_[True, owner[order][1:] != owner[order][:-1]]]
+    return network.seg_bearing_grid_deg[nearest]
 
 
 _MAX_ROUNDS = 200  # rounds of n poses drawn to place n inside a box
@@ -239,7 +263,11 @@ def _draw(network: RoadNetwork, layout: RoadLayout, config: SynthConfig, rng: np
     lane = np.floor(rng.random(n) * lanes).astype(np.int64)
     jitter = np.clip(rng.normal(0.0, 1.0, n) * config.lateral_jitter_m, -_LATERAL_CLIP_M, _LATERAL_CLIP_M)
     offset_v = layout.lane_centre_v(edge, backward, lane) + jitter
-    x, y, bearing = point_on_edge(network, edge, along, offset_v)
+    x, y, _, own = _point_on_edge(network, edge, along, offset_v)
+    # a camera off the centre line near a bend stands on the lane of the segment it is nearest to (on
+    # the inside of the bend its lane has turned there already): the heading follows that one, as the
+    # labeller's match does
+    bearing = _nearest_segment_bearing(network, edge, x, y, own)
     heading_grid = np.mod(bearing + np.where(backward, 180.0, 0.0) + rng.normal(0.0, 1.0, n) * config.heading_jitter_deg, 360.0)
     weather = np.asarray(config.weather, dtype=object)[rng.integers(0, len(config.weather), n)]
     return {"x": x, "y": y, "edge": edge, "backward": backward, "along": along, "lane": lane, "offset_v": offset_v,

@@ -99,7 +99,7 @@ class SynthSource:
         self.layout: RoadLayout = road_layout(self.network, config)
         self.poses: Poses = sample_poses(self.network, self.layout, config, bbox=self.bbox)
         _check_one_frame(self.network, self.poses, self.map_path)
-        self._key = _source_key(self.network, config)
+        self._key = _source_key(self.network, config, self.bbox)
         self._scene = None
         self._renderer = None
         self._lazy = threading.RLock()  # the builder's worker threads may ask for the scene/renderer at once
@@ -273,7 +273,7 @@ def _check_one_frame(network: RoadNetwork, poses: Poses, path: Path | None) -> N
                          "city out of it with synth:MAP?bbox=S,W,N,E", path=path)
 
 
-def _source_key(network: RoadNetwork, config: SynthConfig) -> str:
+def _source_key(network: RoadNetwork, config: SynthConfig, bbox: tuple[float, float, float, float] | None = None) -> str:
     """8 hex digits naming (map content, config): panorama ids of different maps or configs never collide.
 
     The map content is the road geometry (every segment, in node order, and how the edges join), the
@@ -282,6 +282,8 @@ def _source_key(network: RoadNetwork, config: SynthConfig) -> str:
     names its panoramas differently.
     """
     h = hashlib.sha1(json.dumps(config.to_dict(), sort_keys=True).encode())
+    if bbox is not None:  # where the cameras may stand (keys of sources without a box are as before)
+        h.update(json.dumps([round(float(v), 7) for v in bbox]).encode())
     h.update(np.ascontiguousarray(network.node_xy).round(3).tobytes())
     h.update(np.ascontiguousarray(network.way_id).tobytes())
     # shape points and node order move the cameras and the drawn roads as much as the end nodes do
