@@ -24,6 +24,17 @@ def one_torch_thread():
 
 
 @pytest.fixture(scope="session")
+def needs_gl() -> None:
+    """Skip the test where no headless EGL OpenGL context can be made (the renderer needs one)."""
+    from afford.synth.render import RendererUnavailableError, create_context
+
+    try:
+        create_context().release()
+    except RendererUnavailableError as exc:
+        pytest.skip(f"no EGL OpenGL context on this machine: {exc}")
+
+
+@pytest.fixture(scope="session")
 def shared_data() -> Path:
     """``../shared/data``; skips the test with the reason when it is absent."""
     if not SHARED_DATA.is_dir():

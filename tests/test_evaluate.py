@@ -112,7 +112,9 @@ def test_report_rows_are_reproducible(report, run_dir, toy):
         again["tasks"]["heading_angle"]["metrics"]["mae_deg"]["model"]["value"]
 
 
-def test_interrupted_prediction_resumes_from_its_chunks(monkeypatch, tmp_path, run_dir, toy):
+def _interrupt_prediction(monkeypatch, at_call: int) -> dict[str, int]:
+    """Chunks of 8 views, and predict_arrays raising KeyboardInterrupt on its ``at_call``-th call; the
+    returned counter holds the calls (set it past ``at_call`` for no more interruptions)."""
     import afford.evaluate as E
     import afford.evaluate.predict as P
 
@@ -122,11 +124,16 @@ def test_interrupted_prediction_resumes_from_its_chunks(monkeypatch, tmp_path, r
 
     def flaky(run, images, *, batch_size=64):
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == at_call:
             raise KeyboardInterrupt
         return real(run, images, batch_size=batch_size)
 
     monkeypatch.setattr(P, "predict_arrays", flaky)
+    return calls
+
+
+def test_interrupted_prediction_resumes_from_its_chunks(monkeypatch, tmp_path, run_dir, toy):
+    calls = _interrupt_prediction(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         evaluate(run_dir, toy, out=tmp_path / "rep", config=FAST)
     assert len(list((tmp_path / "rep" / ".partial").glob("chunk_*.npz"))) == 2
@@ -134,7 +141,6 @@ def test_interrupted_prediction_resumes_from_its_chunks(monkeypatch, tmp_path, r
     calls["n"] = 10  # no more interruptions
     resumed = evaluate(run_dir, toy, out=tmp_path / "rep", config=FAST)
     assert calls["n"] == 10 + n_chunks - 2  # the two saved chunks were not predicted again
-    monkeypatch.setattr(P, "predict_arrays", real)
     fresh = evaluate(run_dir, toy, out=tmp_path / "fresh", config=FAST)
     pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "rep" / "predictions.parquet"),
                                   pd.read_parquet(tmp_path / "fresh" / "predictions.parquet"))
@@ -143,20 +149,8 @@ def test_interrupted_prediction_resumes_from_its_chunks(monkeypatch, tmp_path, r
 
 def test_chunks_of_another_afford_version_are_predicted_again(monkeypatch, tmp_path, run_dir, toy):
     import afford
-    import afford.evaluate as E
-    import afford.evaluate.predict as P
 
-    monkeypatch.setattr(E, "_CHUNK_VIEWS", 8)
-    real = P.predict_arrays
-    calls = {"n": 0}
-
-    def counting(run, images, *, batch_size=64):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return real(run, images, batch_size=batch_size)
-
-    monkeypatch.setattr(P, "predict_arrays", counting)
+    calls = _interrupt_prediction(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         evaluate(run_dir, toy, out=tmp_path / "rep", config=FAST)
     assert len(list((tmp_path / "rep" / ".partial").glob("chunk_*.npz"))) == 1

@@ -2,29 +2,16 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
 
 from afford._errors import InputError
 from afford.dataset.synthetic import make_toy_dataset
 from afford.evaluate import EvaluateConfig, evaluate
-from afford.train import TrainConfig, load_run
-from afford.train.run import build_model, save_checkpoint
+from afford.train import load_run
+from test_predict_export import _write_run
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def _untrained_run(root: Path, **config) -> Path:
-    """An untrained run folder (config.json + best.pt), as tests/test_predict_export.py writes one."""
-    cfg = TrainConfig(**{"model": "afford-net", "input_size": 32, "augment": "none", "device": "cpu", **config})
-    root.mkdir(parents=True)
-    cfg.save(root / "config.json")
-    torch.manual_seed(0)
-    model = build_model(cfg)
-    save_checkpoint(root / "best.pt", {"model": model.state_dict(), "config": cfg.to_dict(), "epoch": 0, "step": 0})
-    return root
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +28,7 @@ def test_a_diverged_lanes_head_is_refused_not_scored_as_one_lane_everywhere(tmp_
     # ("predictions of ... are not finite"). A diverged lanes head gives NaN probabilities, which the
     # decoder turns into class 1 for every view (predict prints it as null for that reason); evaluate
     # checks only the class, so it scores "1 lane everywhere" as if the model had answered it.
-    run = load_run(_untrained_run(tmp_path / "run", tasks=("num_lanes", "wrong_way"), loss=loss))
+    run = load_run(_write_run(tmp_path / "run", tasks=("num_lanes", "wrong_way"), loss=loss))
     with torch.no_grad():
         run.model.heads.layers["num_lanes"][-1].bias.fill_(float("nan"))
     try:

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 
 from afford.evaluate.metrics import angular_error_deg
 
@@ -16,19 +15,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_kitti import FakeRun, make_drive  # noqa: E402
-
-
-def _untrained_run(root: Path) -> Path:
-    from afford.train import TrainConfig
-    from afford.train.run import build_model, save_checkpoint
-
-    cfg = TrainConfig(model="afford-net", input_size=32, augment="none", device="cpu", tasks=("heading_angle",))
-    root.mkdir(parents=True)
-    cfg.save(root / "config.json")
-    torch.manual_seed(0)
-    model = build_model(cfg)
-    save_checkpoint(root / "best.pt", {"model": model.state_dict(), "config": cfg.to_dict(), "epoch": 0, "step": 0})
-    return root
+from test_predict_export import _write_run  # noqa: E402
 
 
 def test_best_and_worst_example_rows_never_show_the_same_view(tmp_path, monkeypatch):
@@ -40,7 +27,7 @@ def test_best_and_worst_example_rows_never_show_the_same_view(tmp_path, monkeypa
     from afford.evaluate import figures as F
 
     ds = make_toy_dataset(tmp_path / "ds", 200, seed=3, size=32)
-    run = _untrained_run(tmp_path / "run")
+    run = _write_run(tmp_path / "run", tasks=("heading_angle",))
     evaluate(run, ds, out=tmp_path / "first", config=EvaluateConfig(n_resamples=1000, figures=False))
     preds = pd.read_parquet(tmp_path / "first" / "predictions.parquet")
     err = angular_error_deg(preds["heading_angle_pred"].to_numpy(), preds["heading_angle_true"].to_numpy())

@@ -60,13 +60,7 @@ def test_the_spec_takes_a_bbox(wide_map):
         source_from_spec(f"synth:{wide_map}?bbox=10,10,10.1,10.1")
 
 
-def test_build_dataset_renders_a_box_out_of_a_continent(wide_map, tmp_path):
-    from afford.synth.render import RendererUnavailableError, create_context
-
-    try:
-        create_context().release()
-    except RendererUnavailableError as exc:
-        pytest.skip(f"no EGL OpenGL context on this machine: {exc}")
+def test_build_dataset_renders_a_box_out_of_a_continent(wide_map, tmp_path, needs_gl):
     out = tmp_path / "ds"
     spec = f"synth:{wide_map}?n=2&seed=3&size=256x128&weather=clear&bbox=59.99,5.93,60.01,5.97"
     # the map given to label against is the whole continent: build-dataset knows the renders' positions
@@ -80,13 +74,7 @@ def test_build_dataset_renders_a_box_out_of_a_continent(wide_map, tmp_path):
     assert np.isfinite(views["heading_angle_deg"]).all()
 
 
-def test_render_sheet_takes_a_bbox(wide_map, tmp_path, capsys):
-    from afford.synth.render import RendererUnavailableError, create_context
-
-    try:
-        create_context().release()
-    except RendererUnavailableError as exc:
-        pytest.skip(f"no EGL OpenGL context on this machine: {exc}")
+def test_render_sheet_takes_a_bbox(wide_map, tmp_path, capsys, needs_gl):
     out = tmp_path / "sheet.png"
     args = ["render-sheet", "--osm", str(wide_map), "--out", str(out), "--n", "2", "--cols", "2", "--size", "32",
             "--candidates", "20"]
