@@ -271,3 +271,16 @@ def test_fetch_gsv_near_that_finds_nothing_does_not_lock_the_folder_to_that_poin
         err = capsys.readouterr().err
     assert code == 0, err
     assert "different crawl" not in err
+
+
+def test_a_file_where_a_folder_is_wanted_and_a_folder_where_a_map_is_wanted_are_named_so(tmp_path, capsys):
+    # they said "dataset folder does not exist", "no such panorama folder" and "no such OSM file"
+    afile = tmp_path / "f.txt"
+    afile.write_text("x")
+    assert main(["train", str(afile), "--out", str(tmp_path / "run")]) == 2
+    assert "is a file; a dataset is a folder" in _one_error_line(capsys.readouterr().err)
+    assert main(["build-dataset", "--source", str(afile), "--osm", str(afile), "--out", str(tmp_path / "ds")]) == 2
+    assert "is a file, not a panorama folder" in _one_error_line(capsys.readouterr().err)
+    for command in (["render-sheet", "--out", str(tmp_path / "s.png")], ["study", "gps-noise"]):
+        assert main([*command, "--osm", str(tmp_path)]) == 2
+        assert f"{tmp_path}: is a folder, not an OSM file" in _one_error_line(capsys.readouterr().err)

@@ -512,5 +512,6 @@ def open_source(spec: str) -> PanoramaSource:
         return source_from_spec(spec)
     path = Path(spec.split(":", 1)[1] if spec.startswith("local:") else spec)
     if not path.is_dir():
-        raise InputError(f"no such panorama folder (use a folder, local:DIR or synth:MAP): {spec}")
+        what = "is a file, not a panorama folder" if path.is_file() else "no such panorama folder"
+        raise InputError(f"{what} (use a folder, local:DIR or synth:MAP): {spec}")
     return LocalFolderSource(path)

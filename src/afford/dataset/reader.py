@@ -57,6 +57,8 @@ def read_views(
     """
     root = Path(dataset_dir)
     path = root / "views.parquet"
+    if root.is_file():
+        raise InputError("is a file; a dataset is a folder (DIR/images, DIR/views.parquet)", path=root)
     if not root.is_dir():
         raise DataNotFoundError("dataset folder does not exist", path=root)
     if not path.is_file():

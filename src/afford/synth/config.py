@@ -52,7 +52,8 @@ class SynthConfig:
         Standard deviation of the car's position across its lane about the lane centre, metres
         (clipped to +-0.6 m so the car stays in its lane).
     junction_fraction
-        Share of poses placed 3 to 35 m before a junction (the rest uniformly along the roads).
+        Share of poses placed 3 to 35 m before a junction's box, where the road's own surface ends (the rest
+        uniformly along the roads).
     lane_width_m, default_width_m
         Lane width, and carriageway width where ``lanes`` is untagged (the labeller's values).
     bike_lane_width_m, parking_width_m
