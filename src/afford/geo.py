@@ -128,6 +128,14 @@ def split_at_antimeridian(west_deg: float, east_deg: float) -> list[tuple[float,
     return [(w, e) for w, e in ((west_deg, 180.0), (-180.0, east_deg)) if w < e]
 
 
+def bbox_centre(bbox: tuple[float, float, float, float]) -> tuple[float, float]:
+    """``(lat, lon)`` of the centre of a ``(south, west, north, east)`` box, along the arc for one across the
+    antimeridian, and off the poles (a frame's origin cannot lie on one)."""
+    south, west, north, east = bbox
+    lon = west + lon_width_deg(west, east) / 2
+    return float(np.clip((south + north) / 2, -89.9999, 89.9999)), (lon + 180.0) % 360.0 - 180.0
+
+
 def parse_bbox(text: str) -> tuple[float, float, float, float]:
     """``"S,W,N,E"`` degrees (``"37.79,-122.41,37.80,-122.40"``) -> the box :func:`check_bbox` returns.
 
@@ -163,7 +171,7 @@ def check_bbox(bbox: tuple[float, float, float, float]) -> tuple[float, float, f
         raise InputError(f"bbox {tuple(bbox)} has a non-finite value (order is S,W,N,E)")
     if not -90 <= south < north <= 90:
         raise InputError(f"bbox south {south} must be below north {north}, both in [-90, 90] (order is S,W,N,E)")
-    if not (-180 <= west <= 180 and -180 <= east <= 180 and west != east) or (west, east) == (180.0, -180.0):
+    if not (-180 <= west <= 180 and -180 <= east <= 180) or lon_width_deg(west, east) == 0:  # 180 to -180 too
         raise InputError(f"bbox west {west} and east {east} must be different meridians, both in [-180, 180] "
                          "(order is S,W,N,E)")
     if west > east and lon_width_deg(west, east) > MAX_WRAPPED_WIDTH_DEG:

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         # the system refused a file (no permission, a read-only or full disk): the user's to fix, so one
         # line naming it, as for bad input; an OSError without a file name stays a bug with a traceback
-        if exc.filename is None or not isinstance(exc, _USER_OS_ERRORS) and exc.errno not in _USER_ERRNOS:
+        if exc.filename is None or (not isinstance(exc, _USER_OS_ERRORS) and exc.errno not in _USER_ERRNOS):
             raise
         print(f"afford: error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return 2

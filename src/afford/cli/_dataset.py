@@ -133,7 +133,7 @@ def register(app: typer.Typer) -> None:
         from rich.table import Table
 
         from afford._errors import InputError
-        from afford.dataset.split import SplitConfig, split_dataset, split_dataset_like
+        from afford.dataset.split import SIDES, SplitConfig, split_dataset, split_dataset_like
 
         where = f" into {into}" if into is not None else ""
         if like is not None:
@@ -151,7 +151,7 @@ def register(app: typer.Typer) -> None:
         table.add_column("side")
         table.add_column("panoramas", justify="right")
         table.add_column("views", justify="right")
-        for side in ("train", "val", "test", "buffer"):
+        for side in SIDES:
             if side in counts["panoramas"]:
                 table.add_row(side, f"{counts['panoramas'][side]:,}", f"{counts['views'].get(side, 0):,}")
         console = Console()

@@ -72,8 +72,9 @@ def gps_noise(
     from afford.synth.study import gps_noise_study
 
     console = Console(width=max(Console().width, 110))
+    path = _map_path(osm)
     if out is not None:
-        check_out_file(out, inputs=(_map_path(osm),))  # before the study, not after it
+        check_out_file(out, inputs=(path,))  # before the study, not after it
         if out.suffix.lower() != ".csv":
             raise InputError("--out must end in .csv (the study's table)", path=out)
     # a negative sigma only mirrors the noise; beyond 1 km a pose leaves its street (and its frame)
@@ -81,7 +82,6 @@ def gps_noise(
     if not math.isfinite(heading_per_m):
         raise InputError(f"--heading-per-m must be finite, got {heading_per_m!r}")
     offs = _floats(yaw_offsets, "--yaw-offsets")
-    path = _map_path(osm)
     with console.status(f"reading {path}"):
         network = RoadNetwork.from_file(path)
     with console.status(f"labelling {n:,} poses x {len(offs)} yaws at {len(sig) + 1} noise levels"):
@@ -128,23 +128,22 @@ def register(app: typer.Typer) -> None:
 
         from afford._errors import InputError
         from afford._io import check_out_file
-        from afford.geo import LocalFrame, parse_bbox
+        from afford.geo import parse_bbox
         from afford.osm import RoadNetwork
         from afford.synth import SynthSource
         from afford.synth.sheet import render_sheet
-        from afford.synth.source import bbox_centre
 
         styles = {"eu": ["eu"], "us": ["us"], "fi": ["fi"], "both": ["eu", "us"]}.get(markings)
         if styles is None:
             raise InputError(f"--markings must be eu, us, fi or both, got {markings!r}")
         console = Console(stderr=True)
+        path = _map_path(osm)
         # before rendering, not after it; the labels go beside the PNG as .json (an Overpass map's suffix)
         for written in (out, out.with_suffix(".json")):
-            check_out_file(written, inputs=(_map_path(osm),))
-        path = _map_path(osm)
+            check_out_file(written, inputs=(path,))
         box = None if bbox is None else parse_bbox(bbox)
         with console.status(f"reading {path}"):
-            network = RoadNetwork.from_file(path, bbox=box, frame=None if box is None else LocalFrame(*bbox_centre(box)))
+            network = RoadNetwork.from_file(path, bbox=box)
         sources = [SynthSource(network, n_panos=candidates, seed=seed, markings=m, weather=weather, bbox=box)
                    for m in styles]
         try:

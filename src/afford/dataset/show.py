@@ -11,6 +11,7 @@ import pandas as pd
 from afford._errors import DataNotFoundError, InputError
 from afford._io import atomic_path, check_out_file
 from afford.dataset.reader import read_parquet_file
+from afford.dataset.split import SIDES
 
 
 def label_lines(row: pd.Series) -> list[str]:
@@ -69,8 +70,8 @@ def contact_sheet(
     if split is not None:
         if "split" not in views.columns:
             raise InputError("no split column yet; run `afford split` first", path=path)
-        if split not in ("train", "val", "test", "buffer"):
-            raise InputError(f"--split must be train, val, test or buffer, got {split!r}", path=path)
+        if split not in SIDES:
+            raise InputError(f"--split must be {', '.join(SIDES[:-1])} or {SIDES[-1]}, got {split!r}", path=path)
         views = views[views["split"] == split]
     if view_ids is not None:
         views = views.set_index("view_id").loc[view_ids].reset_index()

@@ -30,6 +30,7 @@ from afford.geo import LocalFrame, geodesic_distance_m
 
 SplitBy = Literal["longitude", "latitude", "block", "random"]
 _PRIORITY = {"train": 0, "val": 1, "test": 2}
+SIDES = ("train", "val", "test", "buffer")  # every value of the split column
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,7 @@ def assign_splits(lat: np.ndarray, lon: np.ndarray, config: SplitConfig = SplitC
         raise InputError("no panorama to split")
     frame = LocalFrame.around(lat, lon)
     x, y = frame.to_xy(lat, lon)
-    near = _Near(x, y, lat, lon, frame)
+    near = (frame, lat, lon)  # for the buffer, measured in true metres
     rng = np.random.default_rng(config.seed)
     if config.folds:
         return _check_sides(_apply_buffer(sides := _fold_sides(x, y, config, rng), near, config.buffer_m), sides, config)
@@ -226,39 +227,31 @@ def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_va
     return names[part]
 
 
-@dataclass(frozen=True)
-class _Near:
-    """Panoramas' frame positions and their true positions, for pairs within a distance in true metres."""
+def _pairs_within(frame: LocalFrame, lat: np.ndarray, lon: np.ndarray, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs ``(a, b)`` (both orders, and each with itself) whose geodesic distance is at most ``distance_m``.
 
-    x: np.ndarray
-    y: np.ndarray
-    lat: np.ndarray
-    lon: np.ndarray
-    frame: LocalFrame
-
-    def pairs_within(self, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """Index pairs ``(a, b)`` (both orders, and each with itself) whose geodesic distance is at most ``distance_m``.
-
-        The frame reads distances long away from its central meridian (5 % across a continent), so
-        candidates are found within ``distance_m`` times its largest stretch here, then measured on
-        the ellipsoid.
-        """
-        _, stretch = self.frame.worst_scale_error(self.lat, self.lon, self.x)
-        pts = shapely.points(np.column_stack([self.x, self.y]))
-        a, b = shapely.STRtree(pts).query(pts, predicate="dwithin", distance=distance_m * (1.0 + stretch) * (1 + 1e-9))
-        if stretch > 1e-6:  # beyond rounding: keep the pairs truly within distance_m
-            keep = geodesic_distance_m(self.lat[a], self.lon[a], self.lat[b], self.lon[b]) <= distance_m
-            a, b = a[keep], b[keep]
-        return a, b
+    The frame reads distances long away from its central meridian (5 % across a continent), so
+    candidates are found within ``distance_m`` times its largest stretch here, then measured on
+    the ellipsoid.
+    """
+    x, y = frame.to_xy(lat, lon)
+    _, stretch = frame.worst_scale_error(lat, lon, x)
+    pts = shapely.points(np.column_stack([x, y]))
+    a, b = shapely.STRtree(pts).query(pts, predicate="dwithin", distance=distance_m * (1.0 + stretch) * (1 + 1e-9))
+    if stretch > 1e-6:  # beyond rounding: keep the pairs truly within distance_m
+        keep = geodesic_distance_m(lat[a], lon[a], lat[b], lon[b]) <= distance_m
+        a, b = a[keep], b[keep]
+    return a, b
 
 
-def _apply_buffer(split: np.ndarray, near: _Near, buffer_m: float) -> np.ndarray:
+def _apply_buffer(split: np.ndarray, near: tuple[LocalFrame, np.ndarray, np.ndarray], buffer_m: float) -> np.ndarray:
     """``split`` with the lower-priority panorama of every pair closer than ``buffer_m`` (true metres) on
-    two sides set to ``"buffer"``; panoramas already in the buffer take part in no pair."""
+    two sides set to ``"buffer"``; ``near`` is ``(frame, lat, lon)`` of the panoramas. Panoramas already
+    in the buffer take part in no pair."""
     if buffer_m <= 0:
         return split
     out = split.copy()
-    a, b = near.pairs_within(buffer_m)
+    a, b = _pairs_within(*near, buffer_m)
     prio = np.array([_PRIORITY.get(s, -1) for s in split], dtype=np.int64)
     cross = (a < b) & (split[a] != split[b]) & (prio[a] >= 0) & (prio[b] >= 0)
     lower = np.where(prio[a[cross]] < prio[b[cross]], a[cross], b[cross])
@@ -291,8 +284,7 @@ def assign_splits_like(lat: np.ndarray, lon: np.ndarray, ref_lat: np.ndarray, re
     tree = shapely.STRtree(shapely.points(np.column_stack([rx, ry])))
     _, nearest = tree.query_nearest(shapely.points(np.column_stack([x, y])), all_matches=False)
     sides = ref_split[nearest]
-    near = _Near(np.concatenate([x, rx]), np.concatenate([y, ry]), all_lat, all_lon, frame)
-    both = _apply_buffer(np.concatenate([sides, ref_split]), near, buffer_m)
+    both = _apply_buffer(np.concatenate([sides, ref_split]), (frame, all_lat, all_lon), buffer_m)
     out = both[: len(lat)]
     if not (out == "train").any():
         raise InputError(f"no panorama is nearest to a reference train panorama (beyond {buffer_m:g} m of the other sides)")
@@ -452,7 +444,7 @@ def split_dataset_like(dataset_dir: str | Path, reference_dir: str | Path, buffe
     _, _, ref = _read_panoramas(ref_root, need_split=True)
     path, views, panos = _read_panoramas(root)
     ref_sides = ref["split"].astype(object).to_numpy()
-    unknown = sorted({str(s) for s in ref_sides} - {"train", "val", "test", "buffer"})
+    unknown = sorted({str(s) for s in ref_sides} - set(SIDES))
     if unknown:
         raise InputError(f"split values {unknown} are not train, val, test or buffer", path=ref_root / "views.parquet")
     sides = pd.Series(assign_splits_like(panos["lat"].to_numpy(), panos["lon"].to_numpy(), ref["lat"].to_numpy(),

@@ -446,8 +446,9 @@ class Cropper:
         return found
 
     def _prepare(self, pano: np.ndarray) -> np.ndarray:
-        check_equirect(pano, where="panorama")  # 1 px slack: an odd width still spans 360 deg, and the tables
-        return _antialias(pano, self.config) if self.config.antialias else pano  # are made for its shape
+        # check_equirect allows 1 px slack: an odd width still spans 360 deg, and the tables are made for its shape
+        check_equirect(pano, where="panorama")
+        return _antialias(pano, self.config) if self.config.antialias else pano
 
     def crop(
         self,

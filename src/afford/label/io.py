@@ -225,5 +225,3 @@ def _config_object(raw: bytes, path: Path) -> dict:
 
 def _config_path(path: Path) -> Path:
     return path.with_name(path.name + ".config.json")
-
-

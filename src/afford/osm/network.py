@@ -36,7 +36,7 @@ import numpy as np
 import shapely
 
 from afford._errors import InputError
-from afford.geo import LocalFrame, grid_bearing_deg
+from afford.geo import LocalFrame, bbox_centre, grid_bearing_deg
 from afford.osm import tags as osm_tags
 from afford.osm.reader import OsmData, OsmWays, read_osm
 
@@ -137,11 +137,14 @@ class RoadNetwork:
         Only the ways of ``config.drivable_highways`` are read (the rest never reach Python), building
         footprints only with ``buildings`` (the renderer draws them; labels do not use them), and with
         ``bbox`` (``lat_min, lon_min, lat_max, lon_max``) only the ways whose bounding box overlaps it: the network
-        of a city out of a country extract, its frame centred on the city.
+        of a city out of a country extract, its frame (unless given) centred on the box, not on the roads
+        read (one long road reaching in would move it hundreds of km away).
         """
         data = read_osm(path, highways=config.drivable_highways, buildings=buildings, bbox=bbox)
         if bbox is not None and not any(config.is_drivable(t) for t in data.roads.tags):
             raise InputError(f"no drivable roads in this map reach into bbox {tuple(bbox)} (S, W, N, E)", path=path)
+        if bbox is not None and frame is None:
+            frame = LocalFrame(*bbox_centre(bbox))
         return cls.from_osm(data, config, frame=frame)
 
     @classmethod

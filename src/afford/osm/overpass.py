@@ -99,9 +99,8 @@ def fetch_overpass(
     if not out.name.lower().endswith((".json", ".json.gz")):
         raise InputError("output must end in .json or .json.gz", path=out)
     check_out_file(out, option="output", give="a .json or .json.gz file")  # before the download (minutes)
-    check_out_dir(cache_dir or default_cache_dir(), option="--cache-dir")
+    cache_dir = check_out_dir(cache_dir or default_cache_dir(), option="--cache-dir")
     query = overpass_query(bbox, server_timeout_s=config.server_timeout_s)
-    cache_dir = cache_dir or default_cache_dir()
     cached = cache_dir / f"{hashlib.sha256((config.url + query).encode()).hexdigest()[:24]}.json.gz"
     raw = _read_cached(cached)
     if raw is None:

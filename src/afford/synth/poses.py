@@ -196,20 +196,15 @@ def _point_on_edge(network: RoadNetwork, edge: np.ndarray, along_m: np.ndarray, 
 
 
 def _nearest_segment_bearing(network: RoadNetwork, edge: np.ndarray, x: np.ndarray, y: np.ndarray,
-                             own: np.ndarray) -> np.ndarray:
-    """Grid bearing of the segment of each point's edge nearest to it; its own segment ``own`` on a tie."""
-    first, last = network.edge_seg_offsets[edge], network.edge_seg_offsets[edge + 1]
-    counts = last - first
-    owner = np.repeat(np.arange(len(edge)), counts)
-    seg = np.repeat(first, counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
-    a, ab = network.seg_xy0[seg], network.seg_xy1[seg] - network.seg_xy0[seg]
-    len2 = np.einsum("ij,ij->i", ab, ab)
-    p = np.column_stack([x[owner], y[owner]]) - a
-    t = np.clip(np.einsum("ij,ij->i", p, ab) / np.where(len2 > 0, len2, 1.0), 0.0, 1.0)
-    dist = np.hypot(p[:, 0] - t * ab[:, 0], p[:, 1] - t * ab[:, 1])
-    dist = np.where(seg == own[owner], dist - 1e-9, dist)  # a tie keeps the point's own segment
-    order = np.lexsort((dist, owner))
-    nearest = seg[order][np.r_[True, owner[order][1:] != owner[order][:-1]]]
+                             own: np.ndarray, offset_v: np.ndarray) -> np.ndarray:
+    """Grid bearing of the segment of each point's edge nearest to it (the labeller's match); its own
+    segment ``own`` on a tie. A point lies within ``|offset_v|`` of its own segment, so the search
+    radius holds it."""
+    pi, si, dist, _ = network.segments_near(x, y, float(np.abs(offset_v).max(initial=0.0)) + 1e-6)
+    mine = network.seg_edge[si] == edge[pi]
+    pi, si, dist = pi[mine], si[mine], dist[mine] - 1e-9 * (si[mine] == own[pi[mine]])
+    order = np.lexsort((dist, pi))
+    nearest = si[order][np.r_[True, pi[order][1:] != pi[order][:-1]]]
     return network.seg_bearing_grid_deg[nearest]
 
 
@@ -267,7 +262,7 @@ def _draw(network: RoadNetwork, layout: RoadLayout, config: SynthConfig, rng: np
     # a camera off the centre line near a bend stands on the lane of the segment it is nearest to (on
     # the inside of the bend its lane has turned there already): the heading follows that one, as the
     # labeller's match does
-    bearing = _nearest_segment_bearing(network, edge, x, y, own)
+    bearing = _nearest_segment_bearing(network, edge, x, y, own, offset_v)
     heading_grid = np.mod(bearing + np.where(backward, 180.0, 0.0) + rng.normal(0.0, 1.0, n) * config.heading_jitter_deg, 360.0)
     weather = np.asarray(config.weather, dtype=object)[rng.integers(0, len(config.weather), n)]
     return {"x": x, "y": y, "edge": edge, "backward": backward, "along": along, "lane": lane, "offset_v": offset_v,

@@ -26,7 +26,7 @@ from urllib.parse import parse_qsl
 import numpy as np
 
 from afford._errors import DataNotFoundError, InputError
-from afford.geo import LocalFrame, check_bbox, lon_width_deg, parse_bbox
+from afford.geo import check_bbox, parse_bbox
 from afford.imagery.base import Panorama
 from afford.osm import RoadNetwork
 from afford.synth.config import SynthConfig
@@ -94,8 +94,7 @@ class SynthSource:
             self.map_path = network_or_map_path.source
         else:
             self.map_path = Path(network_or_map_path)
-            frame = None if self.bbox is None else LocalFrame(*bbox_centre(self.bbox))
-            self.network = RoadNetwork.from_file(self.map_path, frame=frame, bbox=self.bbox)
+            self.network = RoadNetwork.from_file(self.map_path, bbox=self.bbox)  # its frame centred on the box
         self.layout: RoadLayout = road_layout(self.network, config)
         self.poses: Poses = sample_poses(self.network, self.layout, config, bbox=self.bbox)
         _check_one_frame(self.network, self.poses, self.map_path)
@@ -249,13 +248,6 @@ class SynthSource:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def bbox_centre(bbox: tuple[float, float, float, float]) -> tuple[float, float]:
-    """``(lat, lon)`` of a box's centre, along the arc for one across the antimeridian."""
-    south, west, north, east = bbox
-    lon = west + lon_width_deg(west, east) / 2
-    return (south + north) / 2, (lon + 180.0) % 360.0 - 180.0
 
 
 def _check_one_frame(network: RoadNetwork, poses: Poses, path: Path | None) -> None:
