@@ -212,9 +212,10 @@ class ImageCache:
     Row ``i`` of :attr:`array` is row ``i`` of :attr:`views` (the ok rows of ``views.parquet`` in file
     order). The file is ``<cache_dir>/images_<S>px_<hash>.npy``, keyed by the size and
     :func:`images_fingerprint` (dataset.json, and the ok rows' image paths in order with each file's
-    size and mtime): other ok rows or a changed image build a new file (and delete the stale one of
-    that size), while a re-split, which changes only the split column, reuses it; concurrent
-    jobs on one dataset take turns through a lock file, the later one reusing the earlier's. The
+    size and mtime): other ok rows or a changed image build a new file (and delete the stale ones of
+    that size that no other job is using or building), while a re-split, which changes only the split
+    column, reuses it; concurrent jobs on one dataset take turns through a lock file, the later one
+    reusing the earlier's, and a cache stays on disk while any :class:`ImageCache` holds it. The
     build writes a ``.partial`` file and records its progress every 512 images, so an interrupted build
     resumes where it stopped; the final name appears only when complete (rename).
 
@@ -255,8 +256,11 @@ class ImageCache:
             size = self._stored_size()
         self.size = int(size)
         self.path = _cache_dir(self.root, cache_dir) / f"images_{self.size}px_{self.digest[:16]}.npy"
+        # Held shared for as long as this object lives (its DataLoader workers open the file by name):
+        # a job that builds another version of this size deletes only versions nobody holds.
+        self._lock = _VersionLock(self.path)
         if not self.path.is_file():
-            with _exclusive(self.path.with_name(self.path.name + ".lock")):  # two jobs on one dataset
+            with self._lock.exclusive():  # two jobs on one dataset take turns
                 if not self.path.is_file():  # the other job may have built it while we waited
                     self._build(workers or os.cpu_count() or 1, progress)
         self.array: np.ndarray = np.load(self.path, mmap_mode="r")
@@ -295,28 +299,59 @@ class ImageCache:
         del arr
         os.replace(partial, self.path)
         record.unlink(missing_ok=True)
-        # other versions' caches of this size, and the partial builds of versions a kill left unfinished
-        # (a changed image or other ok rows never resume them: each holds the whole array's size)
-        for pattern in ("*.npy", "*.npy.partial", "*.npy.progress.json"):
-            for stale in self.path.parent.glob(f"images_{self.size}px_{pattern}"):
-                if not stale.name.startswith(self.path.name):
-                    stale.unlink(missing_ok=True)
+        self._remove_stale()
+
+    def _remove_stale(self) -> None:
+        """Delete other versions' caches of this size, and partial builds a kill left unfinished (a changed
+        image or other ok rows never resume them: each holds the whole array's size), except those
+        another job holds: a training still reading one, or a build still writing it."""
+        versions: dict[str, list[Path]] = {}
+        for suffix in (".npy", ".npy.partial", ".npy.progress.json"):
+            for stale in self.path.parent.glob(f"images_{self.size}px_*{suffix}"):
+                versions.setdefault(stale.name[: len(stale.name) - len(suffix)] + ".npy", []).append(stale)
+        for name, files in versions.items():
+            if name != self.path.name:
+                with _VersionLock(self.path.with_name(name), shared=False).exclusive(wait=False) as free:
+                    for stale in files if free else ():
+                        stale.unlink(missing_ok=True)
 
 
-@contextmanager
-def _exclusive(lock_path: Path):
-    """Hold an exclusive advisory lock on ``lock_path`` (POSIX ``flock``; no lock where unavailable)."""
-    try:
-        import fcntl
-    except ImportError:  # not POSIX: concurrent builds are then the user's to avoid
-        yield
-        return
-    with open(lock_path, "a+") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+class _VersionLock:
+    """A POSIX ``flock`` on ``<cache>.lock``: shared while a job uses that cache version, exclusive while
+    one builds or deletes it (no lock where ``fcntl`` is unavailable: concurrency is then the user's to avoid).
+
+    The lock file itself is never deleted: a job may hold it open, and a new file by the same name
+    would be a second, unrelated lock.
+    """
+
+    def __init__(self, cache_path: Path, *, shared: bool = True):
         try:
-            yield
+            import fcntl
+        except ImportError:
+            self._file = None
+            return
+        self._fcntl, self._shared = fcntl, shared
+        self._file = open(cache_path.with_name(cache_path.name + ".lock"), "a+")  # closed with this object
+        if shared:
+            fcntl.flock(self._file, fcntl.LOCK_SH)
+
+    @contextmanager
+    def exclusive(self, *, wait: bool = True):
+        """Hold the lock exclusively (yield True), or yield False without waiting when ``wait`` is off and
+        another job holds it; then back to a shared hold (or none, for a lock made with ``shared=False``)."""
+        if self._file is None:
+            yield True
+            return
+        fcntl = self._fcntl
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
         finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+            fcntl.flock(self._file, fcntl.LOCK_SH if self._shared else fcntl.LOCK_UN)
 
 
 def _cache_dir(root: Path, cache_dir: str | Path | None) -> Path:

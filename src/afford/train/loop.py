@@ -235,6 +235,9 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
     augment = build_augmentation(config.augment)
     augment = augment.to(device) if augment is not None else None
     local_batch = _local_batch(config.batch_size, dist.world)
+    if math.ceil(len(train_rows) / dist.world) < 2:  # BatchNorm cannot train on a batch of one
+        raise InputError(f"only {len(train_rows)} usable row(s) with split == 'train' for {dist.world} process(es); "
+                         "training needs at least 2 a process", path=Path(dataset_dir) / "views.parquet")
     n_batches = _n_batches(math.ceil(len(train_rows) / dist.world), local_batch)
     writer = _tensorboard(out, pos.step) if dist.rank == 0 else None
 
@@ -407,9 +410,9 @@ def _split_rows(views, dataset_dir, labels) -> tuple[np.ndarray, np.ndarray]:
     labelled = np.logical_or.reduce([known for _, known in labels.values()])
     train_rows = np.flatnonzero((split == "train") & labelled)
     val_rows = np.flatnonzero((split == "val") & labelled)
+    tasks = ", ".join(labels)
     for name, rows in (("train", train_rows), ("val", val_rows)):
         if len(rows) == 0:
-            tasks = ", ".join(labels)
             raise InputError(f"no usable rows with split == {name!r} (status ok and a known label of {tasks})", path=where)
     return train_rows, val_rows
 
