@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from afford.cli import main
 from afford.geo import LocalFrame, bbox_around, in_bbox
@@ -136,10 +137,14 @@ def test_the_pole_clamp_changes_no_ordinary_frame():
 
 def test_views_round_the_north_pole_label_as_the_whole_map(tmp_path):
     path = raw_osm(tmp_path / "np.osm", {1: (89.9999, 0.0), 2: (89.9999, 90.0), 3: (89.9999, 180.0)}, {10: [1, 2, 3]})
-    views = pd.DataFrame([{"view_id": "a", "lat": 89.99995, "lon": 45.0, "heading_deg": 0.0},
+    # a: the chord from lon 0 to lon 90 crosses meridian 45 at right angles, so the road runs east-west
+    # there (true bearing 90 / 270): heading 10 is 80 deg left of 90. (Heading 0 would tie +-90.)
+    # b: the chord from lon 90 to lon 180 runs parallel to meridian -135, the view's north: angle 0.
+    views = pd.DataFrame([{"view_id": "a", "lat": 89.99995, "lon": 45.0, "heading_deg": 10.0},
                           {"view_id": "b", "lat": 89.99995, "lon": -135.0, "heading_deg": 0.0}])
     whole = label_views(RoadNetwork.from_file(path), views)
     pd.testing.assert_frame_equal(label_views_in_map(read_osm(path), views), whole)
+    assert whole["heading_angle_deg"].tolist() == pytest.approx([-80.0, 0.0], abs=0.05)
 
 
 # ------------------------------------------------------------------ 4. build-dataset

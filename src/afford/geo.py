@@ -93,7 +93,8 @@ def bbox_around(lat_deg: ArrayLike, lon_deg: ArrayLike, margin_m: float) -> tupl
     lat_min, lat_max = float(lat.min()) - dlat, float(lat.max()) + dlat
     if lat_min <= -90.0 or lat_max >= 90.0:  # around a pole every longitude is near
         return max(lat_min, -90.0), -180.0, min(lat_max, 90.0), 180.0
-    dlon = margin_m / (111_320.0 * math.cos(math.radians(max(abs(lat_min), abs(lat_max)))))
+    # 111,319.49 m: a degree of the WGS84 equator (a * pi / 180), the longest degree of longitude anywhere
+    dlon = margin_m / (111_319.49 * math.cos(math.radians(max(abs(lat_min), abs(lat_max)))))
     west, east = float(lon.min()), float(lon.max())
     shifted = np.mod(lon, 360.0)  # the same longitudes in [0, 360): narrower where they straddle 180
     if shifted.max() - shifted.min() < east - west:
@@ -202,6 +203,34 @@ def destination(lat: ArrayLike, lon: ArrayLike, bearing_deg: ArrayLike, distance
     return np.asarray(lat2, dtype=np.float64), np.asarray(lon2, dtype=np.float64)
 
 
+def pairs_within_m(frame: LocalFrame, lat: ArrayLike, lon: ArrayLike, distance_m: float, *,
+                   query_lat: ArrayLike | None = None, query_lon: ArrayLike | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Index pairs ``(q, t)`` of places at most ``distance_m`` apart on the ellipsoid.
+
+    ``t`` indexes ``lat``/``lon``; ``q`` indexes ``query_lat``/``query_lon`` (default: ``lat``/``lon``
+    again, giving both orders of every pair and each place with itself). Candidates are found in
+    ``frame`` (any :class:`LocalFrame` holding both sets), within ``distance_m`` times its largest
+    stretch over them (5 % across a continent), then measured geodesically, so a frame centred far
+    away never loses a pair.
+    """
+    import shapely
+
+    lat, lon = np.asarray(lat, np.float64), np.asarray(lon, np.float64)
+    q_lat = lat if query_lat is None else np.asarray(query_lat, np.float64)
+    q_lon = lon if query_lon is None else np.asarray(query_lon, np.float64)
+    all_lat, all_lon = np.concatenate([lat, q_lat]), np.concatenate([lon, q_lon])
+    x, y = frame.to_xy(all_lat, all_lon)
+    _, stretch = frame.worst_scale_error(all_lat, all_lon, x)
+    n = len(lat)
+    tree = shapely.STRtree(shapely.points(np.column_stack([x[:n], y[:n]])))
+    q, t = tree.query(shapely.points(np.column_stack([x[n:], y[n:]])), predicate="dwithin",
+                      distance=distance_m * (1.0 + stretch) * (1 + 1e-9))
+    if stretch > 1e-6:  # beyond rounding: keep the pairs truly within distance_m
+        keep = geodesic_distance_m(q_lat[q], q_lon[q], lat[t], lon[t]) <= distance_m
+        q, t = q[keep], t[keep]
+    return q.astype(np.int64), t.astype(np.int64)
+
+
 @dataclass(frozen=True)
 class LocalFrame:
     """A transverse Mercator frame centred on ``(lat0_deg, lon0_deg)``; ``x`` east, ``y`` north, metres.
@@ -261,7 +290,7 @@ class LocalFrame:
         """Point scale of the frame: frame metres per true metre at each point (1 at the origin's meridian).
 
         The projection is conformal, so one number holds for every direction; it grows with the
-        distance ``x`` from the central meridian, about ``1 + x**2 / (2 R**2)``: 1.0006 at 200 km,
+        distance ``x`` from the central meridian, about ``1 + x**2 / (2 R**2)``: 1.0005 at 200 km,
         1.06 at 2,170 km. Distances read in the frame are that much too long there (from pyproj's
         ``Proj.get_factors``).
         """
@@ -294,13 +323,15 @@ class LocalFrame:
         exact for this frame and needs no series formula.
         """
         lat, lon = self.to_latlon(x_m, y_m)
-        x1, y1 = self.to_xy(lat + 1e-5, lon)
-        return np.degrees(np.arctan2(x1 - np.asarray(x_m, np.float64), y1 - np.asarray(y_m, np.float64)))
+        return self.convergence_at_deg(lat, lon, x_m, y_m)
 
     def convergence_at_deg(self, lat_deg: ArrayLike, lon_deg: ArrayLike, x_m: ArrayLike, y_m: ArrayLike) -> FloatArray:
         """:meth:`convergence_deg` for points whose ``(lat, lon)`` and ``(x, y)`` are both known (one transform less)."""
-        x1, y1 = self.to_xy(np.asarray(lat_deg, np.float64) + 1e-5, lon_deg)
-        return np.degrees(np.arctan2(x1 - np.asarray(x_m, np.float64), y1 - np.asarray(y_m, np.float64)))
+        lat = np.asarray(lat_deg, np.float64)
+        step = np.where(lat > 89.0, -1e-5, 1e-5)  # south near the North Pole: a step north would pass 90
+        x1, y1 = self.to_xy(lat + step, lon_deg)
+        sign = np.sign(step)
+        return np.degrees(np.arctan2(sign * (x1 - np.asarray(x_m, np.float64)), sign * (y1 - np.asarray(y_m, np.float64))))
 
     def true_to_grid_deg(self, bearing_deg: ArrayLike, x_m: ArrayLike, y_m: ArrayLike) -> FloatArray:
         """Convert true bearings at frame points to grid bearings."""

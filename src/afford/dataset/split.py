@@ -26,7 +26,7 @@ import shapely
 from afford._errors import DataNotFoundError, InputError
 from afford._io import atomic_path, check_out_dir, remove_stale_temps, write_json_atomic
 from afford.dataset.reader import read_parquet_file, views_hash
-from afford.geo import LocalFrame, geodesic_distance_m
+from afford.geo import LocalFrame, pairs_within_m
 
 SplitBy = Literal["longitude", "latitude", "block", "random"]
 _PRIORITY = {"train": 0, "val": 1, "test": 2}
@@ -227,23 +227,6 @@ def _whole_blocks(block: np.ndarray, rng: np.random.Generator, n_test: int, n_va
     return names[part]
 
 
-def _pairs_within(frame: LocalFrame, lat: np.ndarray, lon: np.ndarray, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs ``(a, b)`` (both orders, and each with itself) whose geodesic distance is at most ``distance_m``.
-
-    The frame reads distances long away from its central meridian (5 % across a continent), so
-    candidates are found within ``distance_m`` times its largest stretch here, then measured on
-    the ellipsoid.
-    """
-    x, y = frame.to_xy(lat, lon)
-    _, stretch = frame.worst_scale_error(lat, lon, x)
-    pts = shapely.points(np.column_stack([x, y]))
-    a, b = shapely.STRtree(pts).query(pts, predicate="dwithin", distance=distance_m * (1.0 + stretch) * (1 + 1e-9))
-    if stretch > 1e-6:  # beyond rounding: keep the pairs truly within distance_m
-        keep = geodesic_distance_m(lat[a], lon[a], lat[b], lon[b]) <= distance_m
-        a, b = a[keep], b[keep]
-    return a, b
-
-
 def _apply_buffer(split: np.ndarray, near: tuple[LocalFrame, np.ndarray, np.ndarray], buffer_m: float) -> np.ndarray:
     """``split`` with the lower-priority panorama of every pair closer than ``buffer_m`` (true metres) on
     two sides set to ``"buffer"``; ``near`` is ``(frame, lat, lon)`` of the panoramas. Panoramas already
@@ -251,7 +234,7 @@ def _apply_buffer(split: np.ndarray, near: tuple[LocalFrame, np.ndarray, np.ndar
     if buffer_m <= 0:
         return split
     out = split.copy()
-    a, b = _pairs_within(*near, buffer_m)
+    a, b = pairs_within_m(*near, buffer_m)
     prio = np.array([_PRIORITY.get(s, -1) for s in split], dtype=np.int64)
     cross = (a < b) & (split[a] != split[b]) & (prio[a] >= 0) & (prio[b] >= 0)
     lower = np.where(prio[a[cross]] < prio[b[cross]], a[cross], b[cross])

@@ -155,18 +155,25 @@ def read_human(path: str | Path, *, tasks: tuple[str, ...] = TASK_NAMES) -> pd.D
     if not path.is_file():
         raise DataNotFoundError("human-answers CSV not found", path=path)
     try:
-        df = pd.read_csv(path, dtype=str, skipinitialspace=True)
+        # index_col=False: rows that all end in a comma (some spreadsheets' export) would otherwise make
+        # view_id the index and shift every answer one column left. Blank lines are kept, then dropped
+        # below, so that an error's line number is the file's.
+        df = pd.read_csv(path, dtype=str, skipinitialspace=True, index_col=False, skip_blank_lines=False)
     except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise InputError(f"not a readable CSV ({str(exc).splitlines()[0]})", path=path) from None
+    df.index = pd.RangeIndex(len(df)) + 2  # the file's line of each row (the header is line 1)
+    df = df[df.notna().any(axis=1)]
     if "view_id" not in df.columns:
         raise InputError("no 'view_id' column in the header", path=path, line=1)
     unknown = [c for c in df.columns if c != "view_id" and c not in BY_NAME]
     if unknown:
         raise InputError(f"unknown column(s) {unknown}; use task names: {', '.join(TASK_NAMES)}", path=path, line=1)
+    if df["view_id"].isna().any():
+        raise InputError("a row without a view_id", path=path, line=int(df.index[np.flatnonzero(df["view_id"].isna().to_numpy())[0]]))
     dup = df["view_id"].duplicated()
     if dup.any():
         i = int(np.flatnonzero(dup.to_numpy())[0])
-        raise InputError(f"view_id {df['view_id'].iloc[i]!r} appears twice", path=path, line=i + 2)
+        raise InputError(f"view_id {df['view_id'].iloc[i]!r} appears twice", path=path, line=int(df.index[i]))
     cols = [c for c in df.columns if c in tasks]
     out = pd.DataFrame(index=df["view_id"].astype(str))
     for c in cols:
@@ -183,7 +190,7 @@ def read_human(path: str | Path, *, tasks: tuple[str, ...] = TASK_NAMES) -> pd.D
             bad |= v.notna() & ((v < 0) | ~np.isfinite(v))
         if bad.any():
             i = int(np.flatnonzero(bad.to_numpy())[0])
-            raise InputError(f"bad {c} value {df[c].iloc[i]!r}", path=path, line=i + 2)
+            raise InputError(f"bad {c} value {df[c].iloc[i]!r}", path=path, line=int(df.index[i]))
         values = v.to_numpy(dtype=np.float64)
         out[c] = wrap_deg(values, decimals=None) if kind == "angle" else values
     return out
@@ -203,8 +210,10 @@ def _predict_split(
 
     partial = out / partial_name
     meta = partial / "meta.json"
-    if meta.is_file() and json.loads(meta.read_text(encoding="utf-8")) != key:
-        shutil.rmtree(partial)  # another run, dataset or checkpoint: stale
+    if partial.is_dir() and (not meta.is_file() or json.loads(meta.read_text(encoding="utf-8")) != key):
+        # another run, dataset or checkpoint: stale; or chunks without their key (a kill in the middle
+        # of removing the folder can take meta.json first), which nothing ties to this run
+        shutil.rmtree(partial)
     if not meta.is_file():
         write_json_atomic(meta, key)
     view_ids = rows["view_id"].astype(str).to_numpy(dtype=str)

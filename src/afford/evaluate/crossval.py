@@ -376,7 +376,9 @@ def render_pooled(pooled: dict[str, Any]) -> str:
     if fc["checked"]:
         lines.append(f"- folds: {len(fc['present'])} of the {fc['folds']} of `afford split --by {fc['by']} --folds "
                      f"{fc['folds']} --buffer-m {fc['buffer_m']:g}`" + (f" of `{fc['copy_of']}`" if fc.get("copy_of") else "")
-                     + (f"; **missing folds {fc['missing']}**: the pooled test set is not the whole map"
+                     + (f"; the pooled set is the folds' `{pooled['split']}` sides, not the whole map"
+                        if pooled["split"] != "test"  # only the K test sides partition the map
+                        else f"; **missing folds {fc['missing']}**: the pooled test set is not the whole map"
                         if fc["missing"] else "; every panorama outside the buffers is scored once"))
     else:
         lines.append(f"- folds: {fc['note']}")

@@ -18,10 +18,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
-import shapely
 
 from afford.dataset.reader import views_hash
-from afford.geo import LocalFrame
+from afford.geo import LocalFrame, pairs_within_m
 
 OVERLAP_RADIUS_M = 30.0  # the split's default buffer: closer than this, two cameras see the same street
 _MAX_CHAIN = 16  # init_from links followed at most (a loop of runs pointing at each other ends here)
@@ -128,16 +127,13 @@ def training_overlap(run_config: dict[str, Any], run_dir: str | Path, evaluated:
 
 
 def _n_near(ev: pd.DataFrame, tr: pd.DataFrame, radius_m: float) -> int:
-    """Evaluated panoramas with a training panorama within ``radius_m`` (same position included)."""
+    """Evaluated panoramas with a training panorama within ``radius_m`` true metres (same position included)."""
     if ev.empty or tr.empty:
         return 0
     lat = np.concatenate([ev["lat"].to_numpy(np.float64), tr["lat"].to_numpy(np.float64)])
     lon = np.concatenate([ev["lon"].to_numpy(np.float64), tr["lon"].to_numpy(np.float64)])
-    x, y = LocalFrame.around(lat, lon).to_xy(lat, lon)
-    n = len(ev)
-    ex, ey, tx, ty = x[:n], y[:n], x[n:], y[n:]
-    tree = shapely.STRtree(shapely.points(np.column_stack([tx, ty])))
-    hit, _ = tree.query(shapely.points(np.column_stack([ex, ey])), predicate="dwithin", distance=radius_m)
+    hit, _ = pairs_within_m(LocalFrame.around(lat, lon), tr["lat"], tr["lon"], radius_m,
+                            query_lat=ev["lat"], query_lon=ev["lon"])
     return int(len(np.unique(hit)))
 
 

@@ -1,7 +1,7 @@
 """Labelling views anywhere in a map of any extent, a city or a country.
 
 A :class:`~afford.osm.RoadNetwork` measures in one transverse Mercator frame, which reads distances
-too long away from its central meridian (``LocalFrame.scale_factor``: 0.06 % at 200 km, 6 % at
+too long away from its central meridian (``LocalFrame.scale_factor``: 0.05 % at 200 km, 6 % at
 2,170 km), so :func:`~afford.label.label_views` refuses views where that exceeds 0.1 %.
 :func:`label_views_in_map` labels views against networks of the roads near them instead: one
 network when a frame centred on all the views holds them within :data:`TILE_SCALE_ERROR`, else one
