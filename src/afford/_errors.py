@@ -37,6 +37,10 @@ class InputError(AffordError, ValueError):
         super().__init__(where + message)
 
 
+class BadURLError(InputError):
+    """A service URL (``--base-url``) that cannot be requested at all: no item's fault, so a crawl stops."""
+
+
 class DataNotFoundError(AffordError, FileNotFoundError):
     """A file or folder the user named does not exist (or lacks a required part)."""
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import httpx
 
-from afford._errors import AuthError, HTTPStatusError, InputError, NetworkError
+from afford._errors import AuthError, BadURLError, HTTPStatusError, InputError, NetworkError
 
 RETRY_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
 _SECRET_KEYS = ("access_token", "token", "key", "authorization", "api_key")
@@ -178,9 +178,9 @@ class HttpClient:
                 last_problem = f"timed out after {self.config.timeout_s:g} s"
             except httpx.ConnectError:
                 last_problem = "cannot connect (offline, or the host is down)"
-            except (httpx.UnsupportedProtocol, httpx.InvalidURL) as exc:
-                raise InputError(f"{self.service}: {where!r} is not a usable URL ({exc}); "
-                                 "it needs http:// or https:// and a host") from None
+            except (httpx.UnsupportedProtocol, httpx.InvalidURL, UnicodeError) as exc:  # UnicodeError: a host IDNA refuses
+                raise BadURLError(f"{self.service}: {where!r} is not a usable URL ({exc}); "
+                                  "it needs http:// or https:// and a host") from None
             except (httpx.RemoteProtocolError, httpx.NetworkError) as exc:
                 last_problem = f"connection broke off ({type(exc).__name__})"
             except httpx.DecodingError:

@@ -40,9 +40,17 @@ def _base_url(text: str | None) -> str | None:
     if text is None:
         return None
     parts = urlsplit(text)
-    if parts.scheme not in ("http", "https") or not parts.netloc:
-        raise InputError(f"--base-url {text!r} is not an http:// or https:// URL with a host "
-                         "(e.g. http://127.0.0.1:8080)")
+    problem = None
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        problem = "is not an http:// or https:// URL with a host"
+    else:
+        try:
+            parts.port  # noqa: B018 (raises ValueError for a port that is not a number in 0-65535)
+            parts.hostname.encode("idna")  # an empty label ("a..b") or one over 63 characters fails
+        except ValueError as exc:  # UnicodeError is a ValueError
+            problem = f"has a bad host or port ({exc})"
+    if problem:
+        raise InputError(f"--base-url {text!r} {problem} (e.g. http://127.0.0.1:8080)")
     return text
 
 
@@ -178,6 +186,20 @@ def fetch_mapillary(
         if source.truncated:
             typer.echo(f"warning: {len(source.truncated)} boxes returned a full page at the minimum size; "
                        "some images there may be missing", err=True)
+            _record_truncated(out, [b.api_param() for b in source.truncated])
+
+
+def _record_truncated(out: Path, boxes: list[str]) -> None:
+    """Add the possibly truncated boxes to the crawl's ``crawl.json`` (``truncated_boxes``), so the summary
+    of a crawl that a later run finished still says where images may be missing."""
+    import json
+
+    from afford._io import write_json_atomic
+    from afford.imagery.crawl import SUMMARY_FILE
+
+    summary = json.loads((out / SUMMARY_FILE).read_text(encoding="utf-8"))
+    summary["truncated_boxes"] = sorted(set(boxes))
+    write_json_atomic(out / SUMMARY_FILE, summary)
 
 
 def register(app: typer.Typer) -> None:

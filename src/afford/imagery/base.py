@@ -21,7 +21,7 @@ import numpy as np
 
 from afford._errors import InputError
 
-_SAFE_ID = re.compile(r"^[A-Za-z0-9_\-]{1,128}$")
+_SAFE_ID = re.compile(r"[A-Za-z0-9_\-]{1,128}")
 
 
 @dataclass(frozen=True)
@@ -84,7 +84,7 @@ def check_pano_id(pano_id: str, *, where: str | None = None) -> str:
     Anything with a path separator, ``..`` or other characters is refused, so no
     id can make a file appear outside the output folder.
     """
-    if not isinstance(pano_id, str) or not _SAFE_ID.match(pano_id):
+    if not isinstance(pano_id, str) or not _SAFE_ID.fullmatch(pano_id):  # not match: "$" passes a final newline
         raise InputError(f"unsafe panorama id {pano_id!r}: only letters, digits, '_' and '-' are allowed", path=where)
     return pano_id
 

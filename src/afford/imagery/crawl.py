@@ -60,7 +60,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 
-from afford._errors import AffordError, HTTPStatusError, InputError, NetworkError
+from afford._errors import AffordError, BadURLError, HTTPStatusError, InputError, NetworkError
 from afford._io import atomic_open, remove_stale_temps, write_bytes_atomic, write_json_atomic
 from afford.imagery.base import (
     PanoLink,
@@ -653,7 +653,10 @@ def crawl(
                 # A network failure gets one more try in this run before the crawl goes a level
                 # deeper (or runs dry), so a blip neither cuts off the graph behind the item until
                 # the next run nor lets deeper items be saved before it (breadth-first order).
-                due = [i for i, lvl in blipped.items() if item is None or lvl < item[1]]
+                # So does one whose retry --max would otherwise never reach: the quota is about to go to
+                # items after it.
+                near_max = config.max_panos is not None and n_done + len(blipped) >= config.max_panos
+                due = [i for i, lvl in blipped.items() if item is None or lvl < item[1] or near_max]
                 if due:
                     with state.transaction():
                         state.requeue(due)
@@ -765,6 +768,8 @@ def _process(
     except ImageRejected as exc:
         links = exc.links or links
         return fail(exc.reason)
+    except BadURLError:  # the service's URL itself: no item's fault, and every item would fail the same way
+        raise
     except InputError as exc:  # e.g. an unsafe id coming from the service
         return fail(f"bad_input: {exc}")
     except HTTPStatusError as exc:  # 404, 410...: this item's own problem, not an outage

@@ -18,7 +18,9 @@ over a folder in one of three layouts:
 ``xmp``
     ``**/*.jpg`` carrying XMP GPano tags (``GPano:PoseHeadingDegrees``...) and
     a GPS position in EXIF or XMP, as ``streetlevel`` writes them; the pano id
-    is the file stem.
+    is the file stem. streetlevel writes a Street View panorama's heading
+    negated (``360 - heading``); such files (EXIF ImageID, Artist and Copyright
+    "Google") are read back to the car's heading.
 
 ``auto`` picks ``sidecar`` if ``panoramas.csv``/``.json`` exists, else
 ``gsv-xml`` if ``metadata_xml/`` exists, else ``xmp`` if there are JPEGs.
@@ -39,8 +41,10 @@ import json
 import logging
 import math
 import re
+import threading
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
@@ -425,14 +429,39 @@ def _exif_date(exif: Any) -> str | None:
     if not raw:
         return None
     m = re.match(r"^\s*(\d{4}):(\d{2}):(\d{2})(?:[ T](\d{2}):(\d{2}):(\d{2}))?", str(raw))
-    if not m:
-        return None
+    if not m:  # streetlevel writes a Street View capture month as "2015-07" (its CaptureDate), not EXIF's form
+        month = re.match(r"^\s*(\d{4})-(\d{2})(?:-(\d{2}))?\s*$", str(raw))
+        return None if not month else "-".join(x for x in month.groups() if x)
     date = f"{m[1]}-{m[2]}-{m[3]}"
     return (
         date
         if m[4] is None or (m[4], m[5], m[6]) == ("00", "00", "00")
         else f"{date}T{m[4]}:{m[5]}:{m[6]}"
     )
+
+
+_PIL_LIMIT_LOCK = threading.Lock()
+
+
+@contextmanager
+def _no_pixel_limit(image_module: Any):
+    """Lift Pillow's decompression-bomb limit (179 Mpx) while only headers are read: a 24000x12000
+    panorama is ordinary, and OpenCV, which decodes the pixels later, allows 2^30."""
+    with _PIL_LIMIT_LOCK:
+        limit, image_module.MAX_IMAGE_PIXELS = image_module.MAX_IMAGE_PIXELS, None
+        try:
+            yield
+        finally:
+            image_module.MAX_IMAGE_PIXELS = limit
+
+
+def _streetlevel_street_view(exif: Any) -> bool:
+    """Whether streetlevel's Street View download wrote these EXIF tags: the service's pano id as
+    ImageID and "Google" as both Artist and Copyright (streetlevel's exif.py writes exactly that)."""
+    if not exif or not exif.get(32781):
+        return False
+    artist, copyright_ = str(exif.get(315) or "").strip(), str(exif.get(33432) or "").strip()
+    return artist == copyright_ == "Google"
 
 
 def _parse_xmp_jpeg(path: Path) -> Panorama:
@@ -446,7 +475,7 @@ def _parse_xmp_jpeg(path: Path) -> Panorama:
     except InputError as exc:
         raise _Skip(exc.reason) from None
     try:
-        with Image.open(path) as im:
+        with _no_pixel_limit(Image), Image.open(path) as im:  # headers only: no pixel is decoded here
             packet = im.info.get("xmp")
             exif = im.getexif()
     except (OSError, UnidentifiedImageError, SyntaxError, ValueError) as exc:
@@ -474,6 +503,13 @@ def _parse_xmp_jpeg(path: Path) -> Panorama:
             "no GPano:PoseHeadingDegrees (streetlevel omits it when the heading is exactly 0)"
         )
     heading = _heading(props["GPano:PoseHeadingDegrees"], "GPano:PoseHeadingDegrees")
+    extra: dict[str, Any] = {"image": str(path), "format": "xmp"}
+    if _streetlevel_street_view(exif):
+        # streetlevel (0.12) writes a Street View panorama's heading negated: PoseHeadingDegrees =
+        # degrees(-heading) % 360 (streetview.py, heading=-pano.heading), though its heading is clockwise
+        # from north (its docs; the photometa yaw of the centre column, what StreetViewSource uses).
+        heading = (360.0 - heading) % 360.0
+        extra["heading_note"] = "streetlevel Street View file: GPano:PoseHeadingDegrees read as 360 - heading"
     position = _exif_gps(exif)
     if position is None and "exif:GPSLatitude" in props and "exif:GPSLongitude" in props:
         position = (
@@ -489,7 +525,6 @@ def _parse_xmp_jpeg(path: Path) -> Panorama:
         or props.get("exif:DateTimeOriginal")
         or props.get("xmp:CreateDate")
     )
-    extra: dict[str, Any] = {"image": str(path), "format": "xmp"}
     for key, prop in (
         ("pose_pitch_deg", "GPano:PosePitchDegrees"),
         ("pose_roll_deg", "GPano:PoseRollDegrees"),

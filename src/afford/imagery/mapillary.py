@@ -192,6 +192,8 @@ class MapillaryImage:
     @classmethod
     def from_api(cls, item: Mapping[str, Any]) -> MapillaryImage:
         """Build from one element of ``data``; :class:`ImageRejected` names what is missing."""
+        if not isinstance(item, Mapping):
+            raise ImageRejected(f"bad_record: a listing element is a {type(item).__name__}, not an object")
         image_id = str(item.get("id", ""))
         check_pano_id(image_id, where="Mapillary listing")
         source = "computed"
@@ -211,7 +213,11 @@ class MapillaryImage:
         captured = item.get("captured_at")
         captured_at = None
         if isinstance(captured, int | float):
-            captured_at = datetime.fromtimestamp(captured / 1000.0, UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+            try:
+                captured_at = datetime.fromtimestamp(captured / 1000.0, UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+            except (OverflowError, OSError, ValueError):  # beyond year 1-9999: a corrupt capture time
+                log.info("Mapillary: image %s has a capture time out of range (%r ms); kept without one",
+                         image_id, captured)
         sequence = item.get("sequence")
         if isinstance(sequence, Mapping):
             sequence = sequence.get("id")
@@ -397,6 +403,8 @@ class MapillarySource:
             box = stack.pop()
             key = f"mapillary:list:{box.api_param()}"
             if skip(key):
+                if skip(key + "#truncated"):  # listed full at the minimum size by an earlier run: still say so
+                    self.truncated.append(box)
                 continue
             if skip(key + "#split"):  # listed full in an earlier run: go straight to the quarters
                 stack.extend(reversed(box.quadrants()))
@@ -412,6 +420,8 @@ class MapillarySource:
                 self.truncated.append(box)
                 log.warning("Mapillary: box %s still returns a full page at the minimum size; "
                             "images there may be missing", box.api_param())
+                if done is not None:  # before the box's own step, so a resumed run reports it too
+                    done(key + "#truncated", [])
             fresh = [im for im in images if im.image_id not in seen and self._wanted(im)]
             seen.update(im.image_id for im in images)
             if done is not None:
