@@ -53,7 +53,8 @@ def run(console, quick: bool = False) -> None:
     network = RoadNetwork.from_file(osm)
     source = LocalFolderSource(folder)
     n_naive = 20 if quick else 60
-    table = Table(title=f"Building the SF dataset: {len(source)} panoramas x {config.n_views} views, 227x227, 2 cores")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    table = Table(title=f"Building the SF dataset: {len(source)} panoramas x {config.n_views} views, 227x227, {cores} cores")
     for col in ("route", "panoramas timed", "seconds", "views/s", "time for all panoramas (s)"):
         table.add_column(col, justify="left" if col == "route" else "right")
     with tempfile.TemporaryDirectory() as tmp:

@@ -103,7 +103,7 @@ def afford_rate(dataset: Path, out: Path, n_train: int) -> tuple[float, int]:
     """Second-epoch training images/s of ``afford train`` itself (timed through its ``on_step`` hook)."""
     stamps: list[float] = []
     config = TrainConfig(model=MODEL, input_size=SIZE, epochs=2, batch_size=BATCH, augment="none", seed=0,
-                         checkpoint_minutes=0, precision="auto")  # fmt: skip
+                         checkpoint_minutes=0, precision="auto", device="cpu")  # fmt: skip  # the per-item loop's device
     quiet = Console(file=io.StringIO())
     train(dataset, config, out, console=quiet, progress=False, on_step=lambda step: stamps.append(time.perf_counter()))
     per_epoch = len(stamps) // 2

@@ -152,9 +152,12 @@ def _osmnx_route(xml: Path, views: pd.DataFrame, frame) -> tuple[float, float, p
     cands: dict[int, list[int]] = {}
     for v, e in zip(vi.tolist(), ei.tolist(), strict=True):
         cands.setdefault(v, []).append(e)
+    headings = views["heading_deg"].to_numpy(np.float64) + conv  # once, not a pandas lookup per view
+    travels = views["travel_heading_deg"].to_numpy(np.float64) + conv
+    ends = [k[:2] for k in edges.index]  # (u, v) of each edge (the index holds (u, v, key))
     out = []
     for i in range(len(views)):
-        h, travel = views["heading_deg"].iat[i] + conv[i], views["travel_heading_deg"].iat[i] + conv[i]
+        h, travel = headings[i], travels[i]
         pt = Point(x[i], y[i])
         found = [(geoms[e].distance(pt), e) for e in cands.get(i, [])]
         if not found:
@@ -181,7 +184,7 @@ def _osmnx_route(xml: Path, views: pd.DataFrame, frame) -> tuple[float, float, p
         # Walk to the next junction along the geometry, then on through degree-2 nodes.
         pos = geom.project(pt)
         forward = diff(h, axis) <= 90
-        u, v = edges.index[e][0], edges.index[e][1]
+        u, v = ends[e]
         node, prev = (v, u) if forward else (u, v)
         dist = geom.length - pos if forward else pos
         while degree[node] == 2 and dist <= 100:
@@ -258,9 +261,11 @@ def run(console, quick: bool = False) -> None:
     for name, path in maps.items():
         t0 = time.perf_counter()
         net = RoadNetwork.from_file(path)
-        _ = net.segment_tree, net.junction_tree
         build = time.perf_counter() - t0
         views = _views(net, n_views, seed=0)
+        t0 = time.perf_counter()
+        label_views(net, views.iloc[:1])  # builds the spatial indexes labelling uses: counted in the build
+        build += time.perf_counter() - t0
         label_views(net, views.iloc[:1000])  # warm-up
         t0 = time.perf_counter()
         labels = label_views(net, views)
