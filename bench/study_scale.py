@@ -111,15 +111,17 @@ t = time.perf_counter()
 data = read_osm(path) if every_way else read_osm(path, highways=RoadConfig().drivable_highways, buildings=False)
 t_read = time.perf_counter() - t
 t = time.perf_counter(); net = RoadNetwork.from_osm(data); t_net = time.perf_counter() - t
+n_ways = int(len(set(data.roads.ids.tolist()))) if not every_way else None  # distinct drivable ways read
 del data
-t = time.perf_counter(); net.segment_tree; t_tree = time.perf_counter() - t
 pts = net.sample_along(n_views, seed=0)
 rng = np.random.default_rng(1)
 views = {"lat": pts["lat"], "lon": pts["lon"], "heading_deg": np.mod(pts["bearing_deg"] + rng.uniform(-60, 60, n_views), 360)}
+# one view builds the spatial indexes labelling uses (RoadNetwork.grown_tree)
+t = time.perf_counter(); label_views(net, {k: v[:1] for k, v in views.items()}); t_tree = time.perf_counter() - t
 t = time.perf_counter(); lab = label_views(net, views); t_label = time.perf_counter() - t
 s = net.summary()
 print(json.dumps({"read_s": t_read, "network_s": t_net, "index_s": t_tree, "label_s": t_label,
-                  "views_per_s": n_views / t_label, "road_km": s["road_km"], "edges": s["edges"],
+                  "views_per_s": n_views / t_label, "road_km": s["road_km"], "edges": s["edges"], "ways": n_ways,
                   "matched": float((lab["status"] == "ok").mean()),
                   "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """

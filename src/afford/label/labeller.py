@@ -395,7 +395,7 @@ def _ray_on_road(network: RoadNetwork, cfg: LabelConfig, x: np.ndarray, y: np.nd
     width = np.where(network.way_lanes_total > 0, network.way_lanes_total * cfg.lane_width_m, cfg.default_width_m)
     radius_way = width / 2.0 + cfg.clear_margin_m
     rays = shapely.linestrings(np.stack([np.column_stack([x, y]), np.column_stack([x + length * dx, y + length * dy])], axis=1))
-    ri, si = network.segment_tree.query(rays, predicate="dwithin", distance=float(radius_way.max()))
+    ri, si = network.grown_tree("segments", float(radius_way.max())).query(rays)  # a superset; exact below
     if not len(ri):
         return np.zeros(len(x), dtype=bool)
     r = radius_way[network.seg_way[si]]

@@ -125,8 +125,7 @@ class RoadNetwork:
     node_out_offsets: np.ndarray
     node_out_dir: np.ndarray
     buildings: OsmWays | None = None
-    _seg_tree: shapely.STRtree | None = field(default=None, repr=False)
-    _junction_tree: shapely.STRtree | None = field(default=None, repr=False)
+    _grown_trees: dict[str, tuple[float, shapely.STRtree]] = field(default_factory=dict, repr=False)
 
     # ------------------------------------------------------------------ building
     @classmethod
@@ -226,20 +225,31 @@ class RoadNetwork:
         return {"lat": lat, "lon": lon, "x": xy[:, 0], "y": xy[:, 1], "segment": seg, "bearing_deg": bearing}
 
     # ------------------------------------------------------------------ spatial queries
-    @property
-    def segment_tree(self) -> shapely.STRtree:
-        """STRtree over all segments, built on first use (tree index = segment index)."""
-        if self._seg_tree is None:
-            lines = shapely.linestrings(np.stack([self.seg_xy0, self.seg_xy1], axis=1))
-            self._seg_tree = shapely.STRtree(lines)
-        return self._seg_tree
+    def grown_tree(self, what: str, radius_m: float) -> shapely.STRtree:
+        """STRtree over the bounding boxes of the segments (``what="segments"``, tree index = segment
+        index) or junctions (``"junctions"``, index = position in :attr:`junction_nodes`), each grown by
+        at least ``radius_m``.
 
-    @property
-    def junction_tree(self) -> shapely.STRtree:
-        """STRtree over junction points (tree index = position in :attr:`junction_nodes`)."""
-        if self._junction_tree is None:
-            self._junction_tree = shapely.STRtree(shapely.points(self.node_xy[self.junction_nodes]))
-        return self._junction_tree
+        A query geometry's envelope meets box ``i`` whenever the geometry lies within ``radius_m`` of
+        item ``i``, so a plain (predicate-free) query gives a superset of shapely's ``dwithin`` answer,
+        for the caller to filter exactly in numpy: labelling runs 1.4-1.7x faster than with ``dwithin``,
+        which measures every candidate's distance in GEOS. One tree is kept per kind, grown by the
+        largest radius asked so far (a smaller radius reuses it), so a country's network holds two.
+        """
+        held = self._grown_trees.get(what)
+        if held is None or held[0] < radius_m:
+            if what == "segments":
+                lo, hi = np.minimum(self.seg_xy0, self.seg_xy1), np.maximum(self.seg_xy0, self.seg_xy1)
+            elif what == "junctions":
+                lo = hi = self.node_xy[self.junction_nodes].reshape(-1, 2)
+            else:
+                raise ValueError(f"what must be 'segments' or 'junctions', not {what!r}")
+            r = float(radius_m)
+            # each box as its diagonal: the same envelope (all a predicate-free query looks at), 2 vertices, not 5
+            diagonals = shapely.linestrings(np.stack([lo - r, hi + r], axis=1))
+            held = (r, shapely.STRtree(diagonals))
+            self._grown_trees[what] = held
+        return held[1]
 
     def segments_near(self, x_m: np.ndarray, y_m: np.ndarray, radius_m: float) -> tuple[np.ndarray, ...]:
         """All (point, segment) pairs closer than ``radius_m``, with exact distances.
@@ -253,7 +263,7 @@ class RoadNetwork:
         """
         x_m, y_m = np.asarray(x_m, np.float64), np.asarray(y_m, np.float64)
         pts = shapely.points(np.column_stack([x_m, y_m]))
-        pi, si = self.segment_tree.query(pts, predicate="dwithin", distance=radius_m)
+        pi, si = self.grown_tree("segments", radius_m).query(pts)  # a superset: the exact distance filters below
         if len(pi) > 1 and (np.diff(pi) < 0).any():  # STRtree answers in input order; make sure
             order = np.argsort(pi, kind="stable")
             pi, si = pi[order], si[order]
@@ -270,9 +280,11 @@ class RoadNetwork:
         """(point, graph node) pairs of junctions within ``radius_m`` of each point."""
         if not len(self.junction_nodes):
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        pts = shapely.points(np.column_stack([x_m, y_m]))
-        pi, ji = self.junction_tree.query(pts, predicate="dwithin", distance=radius_m)
-        return pi, self.junction_nodes[ji]
+        x_m, y_m = np.asarray(x_m, np.float64), np.asarray(y_m, np.float64)
+        pi, ji = self.grown_tree("junctions", radius_m).query(shapely.points(np.column_stack([x_m, y_m])))
+        nodes = self.junction_nodes[ji]
+        keep = np.hypot(self.node_xy[nodes, 0] - x_m[pi], self.node_xy[nodes, 1] - y_m[pi]) <= radius_m
+        return pi[keep], nodes[keep]
 
 
 # ---------------------------------------------------------------------- construction helpers
