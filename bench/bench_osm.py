@@ -53,11 +53,14 @@ def run(console, quick: bool) -> None:
         table.add_row(name, f"{res['read_s']:.2f}", f"{res['network_s']:.2f}" if network else "",
                       f"{res['peak_mb']:,.0f}", note)
 
-    row("afford, drivable ways only (from_file)", ours, f"{ours['road_km']:,.0f} km of road" if isinstance(ours, dict) else "")
+    row("afford, drivable ways only (from_file)", ours,
+        f"{ours['ways']:,} ways, {ours['road_km']:,.0f} km of road" if isinstance(ours, dict) else "")
     row("afford, every way and building", every, "then the drivable ones: how stop 18 read")
     row("afford, one copy by bbox", city, f"{city['ways']:,} ways kept" if isinstance(city, dict) else "", network=False)
-    row("pyrosm get_network('driving')", theirs, f"{theirs['rows']:,} ways, no graph" if isinstance(theirs, dict) else "",
-        network=False)
+    # pyrosm's "driving" filter leaves out highway=service (Helsinki: 725 ways against afford's 965, of which
+    # 238 service and 2 unclassified), so it returns less than afford does; the table says how much
+    row("pyrosm get_network('driving')", theirs,
+        f"{theirs['rows']:,} ways (no highway=service), no graph" if isinstance(theirs, dict) else "", network=False)
     console.print(table)
     if isinstance(ours, dict) and isinstance(every, dict) and isinstance(theirs, dict):
         console.print(f"afford's drivable-only read: {every['read_s'] / ours['read_s']:.1f}x faster than reading every way, "
