@@ -3,29 +3,15 @@ and each printed label must say what was measured. Never timings."""
 
 from __future__ import annotations
 
-import importlib.util
 import io
 import os
 import re
 import sys
-from pathlib import Path
 
 import pytest
 import torch
 
-BENCH = Path(__file__).resolve().parents[1] / "bench"
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # osm_fixtures, beside this file
-
-
-def _bench(name: str):
-    """Import ``bench/<name>.py`` (bench is a folder of scripts, not a package)."""
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+from test_bench import _bench
 
 
 def test_epoch_bench_trains_afford_on_the_same_device_as_the_per_item_loop(tmp_path, monkeypatch):

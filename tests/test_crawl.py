@@ -282,7 +282,7 @@ def test_a_network_failure_is_retried_by_a_plain_rerun_and_the_graph_behind_it_i
     assert [i for i, _ in _state(tmp_path)[1]] == [f"g_0_{c}" for c in range(6)]
 
 
-@pytest.mark.parametrize("max_panos", [None, 12])
+@pytest.mark.parametrize("max_panos", [None, 12, 5])  # 5: --max falls inside the blip's own level (2)
 def test_a_network_blip_is_retried_before_the_crawl_goes_deeper(tmp_path: Path, max_panos: int | None):
     class Blip(GraphSource):  # one lookup fails after all its retries; the service is fine again at once
         blips = {"g_1_1"}  # level 2 of the grid from g_0_0

@@ -10,45 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from afford._errors import InputError, NetworkError
+from afford._errors import InputError
 from afford.cli import main
 from afford.imagery.base import check_pano_id
-from afford.imagery.crawl import CrawlConfig, GraphSource, crawl
+from afford.imagery.crawl import crawl
 from replay_server import ReplayServer
 from test_crawl import _state, build_grid_source
 from test_streetview import FakeStreetView, grid_bodies
-
-# ----------------------------------------------------------------------------- crawl: network blip under --max
-
-
-def test_a_network_blip_does_not_change_the_saved_set_when_max_falls_inside_its_level(tmp_path: Path):
-    """README: a blip is retried "before it goes a level deeper", and "its next run retries what still
-    failed". With --max falling inside the blip's own level the in-run retry never comes (the max is
-    reached first by a later panorama of the same level), and every rerun stops at max_panos before
-    the retry: the blipped panorama is replaced for good by one discovered after it."""
-
-    class Blip(GraphSource):
-        blips = {"g_1_1"}  # level 2 from g_0_0; level 2 is g_0_2, g_1_1, g_2_0 in discovery order
-
-        def resolve(self, item_id, record=None):
-            if item_id in self.blips:
-                self.blips.discard(item_id)
-                raise NetworkError("Street View failed for x after 5 attempts: timed out after 30 s")
-            return super().resolve(item_id, record)
-
-    grid = build_grid_source()
-    config = CrawlConfig(max_panos=5)
-    crawl(GraphSource(grid.panoramas), tmp_path / "plain", seeds=["g_0_0"], config=config)
-    plain = [i for i, _ in _state(tmp_path / "plain")[1]]
-    assert plain == ["g_0_0", "g_0_1", "g_1_0", "g_0_2", "g_1_1"]  # the uninterrupted crawl (independent BFS)
-
-    blip = Blip(grid.panoramas)
-    blip.blips = {"g_1_1"}
-    crawl(blip, tmp_path / "blip", seeds=["g_0_0"], config=config)
-    crawl(GraphSource(grid.panoramas), tmp_path / "blip", seeds=["g_0_0"], config=config)  # a plain rerun
-    saved = {i for i, _ in _state(tmp_path / "blip")[1]}
-    assert saved == set(plain), f"a transient failure changed what was saved: {sorted(saved ^ set(plain))}"
-
 
 # ----------------------------------------------------------------------------- base.check_pano_id
 

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 
-import cv2
-import numpy as np
 import pytest
 
 from afford._http import HttpClient, HttpConfig
 from afford.cli import main
 from afford.imagery.mapillary import BBox, MapillaryConfig, MapillarySource, _is_oauth_failure
 from replay_server import ReplayServer, Response
+from test_mapillary import _jpeg
 
 TOKEN = "MLY|1234567890|s3cr3t-t0ken-value"
 BOX = BBox(45.0, 7.0, 45.01, 7.01)
@@ -70,12 +69,6 @@ def test_an_out_of_range_captured_at_does_not_abort_the_listing(srv, captured_at
 # ----------------------------------------------------------------------------- truncation is never silent
 
 
-def _jpeg(w: int, h: int, seed: int) -> bytes:
-    rng = np.random.default_rng(seed)
-    img = np.empty((h, w, 3), np.uint8)
-    img[:] = rng.integers(50, 200, 3)
-    img[:, : w // 3] = 255 - img[0, 0]
-    return cv2.imencode(".jpg", img)[1].tobytes()
 
 
 def _fake(srv: ReplayServer, items: list[dict]) -> None:
