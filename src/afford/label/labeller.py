@@ -78,11 +78,12 @@ class LabelConfig:
         of 0, "outside the view", or a distance of ~0 m to the junction's centre.
         False gives the literal walk-only rule.
     off_axis_warn_deg
-        A warning, not a label rule: where the travel heading lies more than this
-        far from the matched road's axis (either direction), the reasons get
-        ``match:travel_off_axis``. The labels stay as defined, but the vehicle is
-        probably not on that road: its own street is missing from the drivable
-        OSM, or it is turning inside a junction (2.8 % of the real SF panoramas).
+        Where the travel heading lies more than this far from the matched road's
+        axis (either direction), the reasons get ``match:travel_off_axis``: the
+        labels stay as defined, but the vehicle is probably not on that road (its
+        own street is missing from the drivable OSM, or it is turning inside a
+        junction; 2.8 % of the real SF panoramas). In the match, competing roads
+        within this of the travel (else camera) heading rank before the others.
     """
 
     max_match_m: float = 10.0
@@ -247,14 +248,16 @@ def _match(network: RoadNetwork, x: np.ndarray, y: np.ndarray, ref_deg: np.ndarr
     pi, si, dist, t = pi[first], si[first], dist[first], t[first]
     seg_bearing = network.seg_bearing_grid_deg[si]
     align = axis_between_deg(ref_deg[pi], seg_bearing)
-    # With a travel heading, a one-way road that the vehicle would drive against ranks after every
-    # road it may drive on (a penalty of 90 deg on the 0-90 axis scale): on a dual carriageway the
-    # legal side wins over the nearer opposite one; among equals the axis alignment decides.
+    # Roads along the travel (else camera) heading, within off_axis_warn_deg, rank first. Among those,
+    # with a travel heading, a one-way road that the vehicle would drive against ranks after every
+    # road it may drive on: on a dual carriageway the legal side wins over the nearer opposite one,
+    # but a car driving a one-way street the wrong way keeps its street, not the cross street at
+    # its junction. Among equals the axis alignment decides.
     oneway = network.way_oneway[network.seg_way[si]]
     legal = np.where(oneway < 0, seg_bearing + 180.0, seg_bearing)
     against = has_travel[pi] & (oneway != 0) & (angle_between_deg(ref_deg[pi], legal, decimals=None) > 90.0)
-    align = align + np.where(against, 90.0, 0.0)
-    order = np.lexsort((si, dist, np.round(align, 6), pi))
+    off_axis = align > cfg.off_axis_warn_deg
+    order = np.lexsort((si, dist, np.round(align, 6), against, off_axis, pi))
     pi, si, dist, t = pi[order], si[order], dist[order], t[order]
     starts = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
     views = pi[starts]
