@@ -39,16 +39,16 @@ def _base_url(text: str | None) -> str | None:
 
     if text is None:
         return None
-    parts = urlsplit(text)
     problem = None
-    if parts.scheme not in ("http", "https") or not parts.hostname:
-        problem = "is not an http:// or https:// URL with a host"
-    else:
-        try:
+    try:
+        parts = urlsplit(text)  # raises ValueError for a bad IPv6 literal ("http://[::1:8080")
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            problem = "is not an http:// or https:// URL with a host"
+        else:
             parts.port  # noqa: B018 (raises ValueError for a port that is not a number in 0-65535)
             parts.hostname.encode("idna")  # an empty label ("a..b") or one over 63 characters fails
-        except ValueError as exc:  # UnicodeError is a ValueError
-            problem = f"has a bad host or port ({exc})"
+    except ValueError as exc:  # UnicodeError is a ValueError
+        problem = f"has a bad host or port ({exc})"
     if problem:
         raise InputError(f"--base-url {text!r} {problem} (e.g. http://127.0.0.1:8080)")
     return text

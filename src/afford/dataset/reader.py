@@ -257,13 +257,19 @@ class ImageCache:
         self.size = int(size)
         self.path = _cache_dir(self.root, cache_dir) / f"images_{self.size}px_{self.digest[:16]}.npy"
         # Held shared for as long as this object lives (its DataLoader workers open the file by name):
-        # a job that builds another version of this size deletes only versions nobody holds.
-        self._lock = _VersionLock(self.path)
-        if not self.path.is_file():
-            with self._lock.exclusive():  # two jobs on one dataset take turns
-                if not self.path.is_file():  # the other job may have built it while we waited
-                    self._build(workers or os.cpu_count() or 1, progress)
-        self.array: np.ndarray = np.load(self.path, mmap_mode="r")
+        # a job that builds another version of this size deletes only versions nobody holds. Builders
+        # take turns on a lock of their own, so one never waits for another's whole training.
+        self._hold = _shared_hold(self.path.with_name(self.path.name + ".lock"))
+        try:
+            if not self.path.is_file():
+                with _exclusive(self.path.with_name(self.path.name + ".build.lock")):
+                    if not self.path.is_file():  # the other job may have built it while we waited
+                        self._build(workers or os.cpu_count() or 1, progress)
+            self.array: np.ndarray = np.load(self.path, mmap_mode="r")
+        except BaseException:  # an interrupted build (Ctrl-C in a notebook keeps this object alive): let go
+            if self._hold is not None:
+                self._hold.close()
+            raise
         if self.array.shape != (len(self.views), 3, self.size, self.size):
             raise InputError(f"cache has shape {self.array.shape}, expected {(len(self.views), 3, self.size, self.size)}; delete it", path=self.path)
 
@@ -311,47 +317,50 @@ class ImageCache:
                 versions.setdefault(stale.name[: len(stale.name) - len(suffix)] + ".npy", []).append(stale)
         for name, files in versions.items():
             if name != self.path.name:
-                with _VersionLock(self.path.with_name(name), shared=False).exclusive(wait=False) as free:
+                with _exclusive(self.path.with_name(name + ".lock"), wait=False) as free:
                     for stale in files if free else ():
                         stale.unlink(missing_ok=True)
 
 
-class _VersionLock:
-    """A POSIX ``flock`` on ``<cache>.lock``: shared while a job uses that cache version, exclusive while
-    one builds or deletes it (no lock where ``fcntl`` is unavailable: concurrency is then the user's to avoid).
+# POSIX flock; where fcntl is unavailable there is no lock, and concurrent jobs are the user's to avoid.
+# Lock files are never deleted: a job may hold one open, and a new file by that name would be a second,
+# unrelated lock.
 
-    The lock file itself is never deleted: a job may hold it open, and a new file by the same name
-    would be a second, unrelated lock.
-    """
 
-    def __init__(self, cache_path: Path, *, shared: bool = True):
+def _shared_hold(lock_path: Path):
+    """An open file holding a shared ``flock`` on ``lock_path`` until it is closed (``None`` without fcntl)."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    f = open(lock_path, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_SH)
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+@contextmanager
+def _exclusive(lock_path: Path, *, wait: bool = True):
+    """Hold an exclusive ``flock`` on ``lock_path`` (yield True), or, with ``wait`` off, yield False at once
+    when another job holds it."""
+    try:
+        import fcntl
+    except ImportError:
+        yield True
+        return
+    with open(lock_path, "a+") as f:
         try:
-            import fcntl
-        except ImportError:
-            self._file = None
-            return
-        self._fcntl, self._shared = fcntl, shared
-        self._file = open(cache_path.with_name(cache_path.name + ".lock"), "a+")  # closed with this object
-        if shared:
-            fcntl.flock(self._file, fcntl.LOCK_SH)
-
-    @contextmanager
-    def exclusive(self, *, wait: bool = True):
-        """Hold the lock exclusively (yield True), or yield False without waiting when ``wait`` is off and
-        another job holds it; then back to a shared hold (or none, for a lock made with ``shared=False``)."""
-        if self._file is None:
-            yield True
-            return
-        fcntl = self._fcntl
-        try:
-            fcntl.flock(self._file, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+            fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
             yield False
             return
         try:
             yield True
         finally:
-            fcntl.flock(self._file, fcntl.LOCK_SH if self._shared else fcntl.LOCK_UN)
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _cache_dir(root: Path, cache_dir: str | Path | None) -> Path:

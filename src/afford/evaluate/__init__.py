@@ -22,6 +22,7 @@ import dataclasses
 import hashlib
 import json
 import shutil
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -158,9 +159,12 @@ def read_human(path: str | Path, *, tasks: tuple[str, ...] = TASK_NAMES) -> pd.D
         # index_col=False: rows that all end in a comma (some spreadsheets' export) would otherwise make
         # view_id the index and shift every answer one column left. Blank lines are kept, then dropped
         # below, so that an error's line number is the file's.
-        df = pd.read_csv(path, dtype=str, skipinitialspace=True, index_col=False, skip_blank_lines=False)
+        with warnings.catch_warnings():  # trailing empty fields warn; _refuse_unnamed_answers checks them
+            warnings.simplefilter("ignore", pd.errors.ParserWarning)
+            df = pd.read_csv(path, dtype=str, skipinitialspace=True, index_col=False, skip_blank_lines=False)
     except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
         raise InputError(f"not a readable CSV ({str(exc).splitlines()[0]})", path=path) from None
+    _refuse_unnamed_answers(path)
     df.index = pd.RangeIndex(len(df)) + 2  # the file's line of each row (the header is line 1)
     df = df[df.notna().any(axis=1)]
     if "view_id" not in df.columns:
@@ -194,6 +198,22 @@ def read_human(path: str | Path, *, tasks: tuple[str, ...] = TASK_NAMES) -> pd.D
         values = v.to_numpy(dtype=np.float64)
         out[c] = wrap_deg(values, decimals=None) if kind == "angle" else values
     return out
+
+
+def _refuse_unnamed_answers(path: Path) -> None:
+    """Raise :class:`InputError` for a row with a non-empty field beyond the header's columns (pandas would
+    drop it with only a warning: a header that forgot a task shifts every answer after it). Empty trailing
+    fields, a spreadsheet's trailing comma, pass."""
+    import csv
+
+    with open(path, encoding="utf-8-sig", newline="") as f:
+        rows = csv.reader(f, skipinitialspace=True)
+        header = next(rows, [])
+        for row in rows:
+            extra = [v for v in row[len(header):] if v.strip()]
+            if extra:
+                raise InputError(f"{len(row)} fields where the header names {len(header)} columns "
+                                 f"(extra {extra!r}): name every answer's task in the header", path=path, line=rows.line_num)
 
 
 # --------------------------------------------------------------------------- prediction

@@ -19,8 +19,9 @@ over a folder in one of three layouts:
     ``**/*.jpg`` carrying XMP GPano tags (``GPano:PoseHeadingDegrees``...) and
     a GPS position in EXIF or XMP, as ``streetlevel`` writes them; the pano id
     is the file stem. streetlevel writes a Street View panorama's heading
-    negated (``360 - heading``); such files (EXIF ImageID, Artist and Copyright
-    "Google") are read back to the car's heading.
+    negated (``360 - heading``); such files (EXIF ImageID, Artist equal to
+    Copyright: "Google", or an uploader with a Street View id) are read back to
+    the car's heading.
 
 ``auto`` picks ``sidecar`` if ``panoramas.csv``/``.json`` exists, else
 ``gsv-xml`` if ``metadata_xml/`` exists, else ``xmp`` if there are JPEGs.
@@ -45,6 +46,7 @@ import threading
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
+from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
@@ -429,9 +431,17 @@ def _exif_date(exif: Any) -> str | None:
     if not raw:
         return None
     m = re.match(r"^\s*(\d{4}):(\d{2}):(\d{2})(?:[ T](\d{2}):(\d{2}):(\d{2}))?", str(raw))
-    if not m:  # streetlevel writes a Street View capture month as "2015-07" (its CaptureDate), not EXIF's form
+    if not m:  # streetlevel writes str(date): "2015-07" (a CaptureDate), or an ISO date-time for uploads
         month = re.match(r"^\s*(\d{4})-(\d{2})(?:-(\d{2}))?\s*$", str(raw))
-        return None if not month else "-".join(x for x in month.groups() if x)
+        if month:
+            return "-".join(x for x in month.groups() if x)
+        try:
+            stamp = datetime.fromisoformat(str(raw).strip())
+        except ValueError:
+            return None
+        if stamp.tzinfo is not None:
+            stamp = stamp.astimezone(UTC)
+        return stamp.strftime("%Y-%m-%dT%H:%M:%S") + ("Z" if stamp.tzinfo is not None else "")
     date = f"{m[1]}-{m[2]}-{m[3]}"
     return (
         date
@@ -455,13 +465,18 @@ def _no_pixel_limit(image_module: Any):
             image_module.MAX_IMAGE_PIXELS = limit
 
 
+# Street View pano ids: Google's own are 22 characters; user uploads' start CIHM0og or AF1Qip.
+_STREET_VIEW_ID = re.compile(r"[A-Za-z0-9_-]{22}|(?:CIHM0og|AF1Qip)[A-Za-z0-9_-]{10,}")
+
+
 def _streetlevel_street_view(exif: Any) -> bool:
-    """Whether streetlevel's Street View download wrote these EXIF tags: the service's pano id as
-    ImageID and "Google" as both Artist and Copyright (streetlevel's exif.py writes exactly that)."""
+    """Whether streetlevel's Street View download wrote these EXIF tags: the pano id as ImageID and the
+    creator as both Artist and Copyright ("Google", or a user upload's uploader), as its exif.py does."""
     if not exif or not exif.get(32781):
         return False
     artist, copyright_ = str(exif.get(315) or "").strip(), str(exif.get(33432) or "").strip()
-    return artist == copyright_ == "Google"
+    image_id = str(exif.get(32781)).strip()
+    return bool(artist) and artist == copyright_ and (artist == "Google" or bool(_STREET_VIEW_ID.fullmatch(image_id)))
 
 
 def _parse_xmp_jpeg(path: Path) -> Panorama:

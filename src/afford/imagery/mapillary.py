@@ -403,8 +403,8 @@ class MapillarySource:
             box = stack.pop()
             key = f"mapillary:list:{box.api_param()}"
             if skip(key):
-                if skip(key + "#truncated"):  # listed full at the minimum size by an earlier run: still say so
-                    self.truncated.append(box)
+                if skip(key + "#truncated") and box not in self.truncated:  # listed full at the minimum size
+                    self.truncated.append(box)  # by an earlier run (or refill): still say so, once
                 continue
             if skip(key + "#split"):  # listed full in an earlier run: go straight to the quarters
                 stack.extend(reversed(box.quadrants()))
@@ -417,7 +417,8 @@ class MapillarySource:
                 stack.extend(reversed(box.quadrants()))
                 continue
             if full:
-                self.truncated.append(box)
+                if box not in self.truncated:
+                    self.truncated.append(box)
                 log.warning("Mapillary: box %s still returns a full page at the minimum size; "
                             "images there may be missing", box.api_param())
                 if done is not None:  # before the box's own step, so a resumed run reports it too
