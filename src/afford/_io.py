@@ -7,6 +7,7 @@ half-written file under its final name.
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import hashlib
 import json
@@ -51,6 +52,39 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+
+
+@contextlib.contextmanager
+def job_lock(lock_path: str | Path, busy: str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock_path`` while a job writes what it guards; raise
+    :class:`InputError` with ``busy`` at once when another job holds it.
+
+    Two jobs writing one folder (two terminals, a relaunched cluster job) would otherwise delete each
+    other's temporary files (:func:`remove_stale_temps` clears a kill's) or mix their outputs. The lock
+    file is left in place: removing it while another job opens it would make two locks of one name.
+    No lock where ``fcntl`` is unavailable.
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    lock_path = Path(lock_path)
+    try:
+        fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o644)
+    except OSError as exc:
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):  # a folder no job can write: nothing to guard
+            yield
+            return
+        raise InputError(f"cannot create a lock file ({exc.strerror or exc})", path=lock_path) from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise InputError(busy, path=lock_path.parent) from None
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def remove_stale_temps(folder: str | Path, names: Iterable[str] | None = None) -> None:

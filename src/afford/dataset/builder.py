@@ -36,6 +36,7 @@ from afford._errors import InputError
 from afford._io import (
     atomic_path,
     file_above,
+    job_lock,
     remove_stale_temps,
     write_bytes_atomic,
     write_json_atomic,
@@ -207,6 +208,14 @@ def build_dataset(
     out = Path(out_dir)
     meta = {"afford_version": __version__, "config": config.to_dict(), "provenance": provenance or {}}
     state = _prepare_folder(out, meta)
+    with job_lock(out / BUILD_LOCK, "another build-dataset is writing this folder; wait for it or use another --out"):
+        remove_stale_temps(out, _OWN_FILES)  # a kill's (afford's own names only); stray images and .build/ go at the end
+        return _build(source, network, out, config, meta, state, progress)
+
+
+def _build(source: PanoramaSource, network: RoadNetwork | RegionalNetworks, out: Path, config: BuildConfig,
+           meta: dict[str, Any], state: str, progress: Callable[[int, int | None], None] | None) -> BuildResult:
+    """The body of :func:`build_dataset`, run while it holds the folder's lock."""
     result = BuildResult(out_dir=out)
     if state == "complete":
         result.already_complete = True
@@ -286,7 +295,6 @@ def _prepare_folder(out: Path, meta: dict[str, Any]) -> str:
             raise InputError(f"this unfinished build was started by afford {old.get('afford_version')}, not "
                              f"{meta['afford_version']}: its labels would mix two versions; use a new --out folder "
                              "or delete it", path=out)
-    remove_stale_temps(out, _OWN_FILES)  # a kill's (afford's own names only); stray images and .build/ go at the end
     if info.is_file():
         return "resume"
     if out.exists() and not all(_left_by_a_start(p) for p in out.iterdir()):
@@ -306,12 +314,14 @@ def _differences(a: Any, b: Any, where: str = "") -> list[str]:
 
 
 _OWN_FILES = ("dataset.json", "views.parquet", "skipped.csv")  # what a build writes at the top of its folder
+BUILD_LOCK = ".build.lock"  # held by the build writing the folder
 
 
 def _left_by_a_start(path: Path) -> bool:
-    """Whether ``path`` (in a folder without dataset.json, its temporary files removed) is what a build
-    killed as it started leaves: ``.build`` or an empty ``images`` (both made before dataset.json)."""
-    return path.name == ".build" or (path.name == "images" and path.is_dir() and not any(path.iterdir()))
+    """Whether ``path`` (in a folder without dataset.json) is what a build killed as it started leaves:
+    ``.build``, an empty ``images`` (both made before dataset.json), its lock, or a temporary file of its own."""
+    own_temp = path.name.endswith(".tmp") and any(path.name.startswith(f".{name}.") for name in _OWN_FILES)
+    return path.name in (".build", BUILD_LOCK) or own_temp or (path.name == "images" and path.is_dir() and not any(path.iterdir()))
 
 
 def _jsonable(obj: Any) -> Any:

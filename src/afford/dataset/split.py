@@ -24,7 +24,14 @@ import pyarrow.parquet as pq
 import shapely
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path, check_out_dir, remove_stale_temps, write_json_atomic
+from afford._io import (
+    atomic_path,
+    check_out_dir,
+    job_lock,
+    remove_stale_temps,
+    sha256_file,
+    write_json_atomic,
+)
 from afford.dataset.reader import read_parquet_file, views_hash
 from afford.geo import LocalFrame, pairs_within_m
 
@@ -319,17 +326,19 @@ def _read_panoramas(root: Path, *, need_split: bool = False) -> tuple[Path, pd.D
 def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, config: dict) -> dict[str, dict]:
     views["split"] = views["pano_id"].map(sides).astype("string")
     table = pa.Table.from_pandas(views, preserve_index=False)
-    remove_stale_temps(root, (path.name, "split.json"))  # of writes a kill cut short (a views table's is its size)
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
     counts = {
         "panoramas": {k: int(v) for k, v in sides.value_counts().sort_index().items()},
         "views": {k: int(v) for k, v in views["split"].value_counts().sort_index().items()},
         "shared_ways": _shared_ways(views),
     }
-    # the views it describes: a kill between the two writes leaves an old split.json that no longer
-    # matches, which read_split_config then ignores
-    write_json_atomic(root / "split.json", {"config": config, "counts": counts, "views_sha256": views_hash(root)})
+    with job_lock(root / ".split.lock", "another split is writing this dataset; wait for it"):
+        remove_stale_temps(root, (path.name, "split.json"))  # of writes a kill cut short (a views table's is its size)
+        with atomic_path(path) as tmp:
+            pq.write_table(table, tmp)
+            views_sha256 = sha256_file(tmp)  # this table's, whatever another job renames into place later
+        # the views it describes: a kill between the two writes leaves an old split.json that no longer
+        # matches, which read_split_config then ignores
+        write_json_atomic(root / "split.json", {"config": config, "counts": counts, "views_sha256": views_sha256})
     return json.loads(json.dumps(counts))
 
 

@@ -578,7 +578,7 @@ def evaluate(
         What was written to ``metrics.json``.
     """
     from afford import __version__
-    from afford._io import check_out_dir
+    from afford._io import check_out_dir, job_lock
     from afford.dataset.reader import images_fingerprint, read_views, views_hash
     from afford.evaluate.overlap import training_overlap
     from afford.train import check_run_dir, load_run
@@ -615,102 +615,104 @@ def evaluate(
            "chunk_views": _CHUNK_VIEWS, "which": config.which,
            "afford_version": __version__}  # a resume after an upgrade predicts again: preprocessing may have changed
     out.mkdir(parents=True, exist_ok=True)
-    remove_stale_report_temps(out)
-    preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)
-    thresholds = {t: 0.5 if config.threshold == "val" else float(config.threshold) for t in tasks}
-    if config.threshold == "val":
-        base_key = key if base_src.resolve() == dataset.resolve() else {  # the tuning rows' dataset version
-            **key, "views_sha256": views_hash(base_src), "images_sha256": images_fingerprint(base_src, base_views)}
-        tuned, threshold_note = _tune_thresholds(run, base_views, base_src, out, tasks, base_key, config.batch_size)
-        thresholds.update(tuned)
-    else:
-        threshold_note = f"fixed at {float(config.threshold):g}"
+    # a second evaluation into this folder would delete this one's temporaries and mix the two reports
+    with job_lock(out / ".evaluate.lock", "another evaluate is writing this report folder; wait for it or use another --out"):
+        remove_stale_report_temps(out)
+        preds = _predict_split(run, rows, dataset, out, key=key, batch_size=config.batch_size)
+        thresholds = {t: 0.5 if config.threshold == "val" else float(config.threshold) for t in tasks}
+        if config.threshold == "val":
+            base_key = key if base_src.resolve() == dataset.resolve() else {  # the tuning rows' dataset version
+                **key, "views_sha256": views_hash(base_src), "images_sha256": images_fingerprint(base_src, base_views)}
+            tuned, threshold_note = _tune_thresholds(run, base_views, base_src, out, tasks, base_key, config.batch_size)
+            thresholds.update(tuned)
+        else:
+            threshold_note = f"fixed at {float(config.threshold):g}"
 
-    groups_all = rows["pano_id"].astype(str).to_numpy() if "pano_id" in rows.columns else None
-    use_groups = groups_all if config.cluster != "none" else None
-    fig_dir = out / "figures"
-    results: dict[str, Any] = {}
-    figures: dict[str, list[str]] = {}
-    table = pd.DataFrame({"view_id": rows["view_id"].astype(str)})
-    if groups_all is not None:
-        table["pano_id"] = groups_all
-    lanes_proba = preds.get("num_lanes_proba")
-    for task in tasks:
-        info = BY_NAME[task]
-        _, n_unknown, n_na = task_rows(split_rows, task)
-        mask, _, _ = task_rows(rows, task)
-        true_all = rows[info.column].astype("Float64").to_numpy(dtype=np.float64, na_value=np.nan)
-        pred_all = np.asarray(preds[task], np.float64)
-        if task == "num_lanes" and lanes_proba is not None:  # a diverged head: NaN probabilities decode to a class
-            pred_all = np.where(np.isfinite(lanes_proba).all(axis=1), pred_all, np.nan)  # refused below, as others are
-        table[f"{task}_true"] = true_all
-        table[f"{task}_pred"] = pred_all
-        counts = {"n_unknown": n_unknown, "n_not_applicable": n_na}
-        try:
-            baseline = fit_baseline(train, task)
-        except InputError as exc:
-            results[task] = {"task": task, "skipped": str(exc), "n_evaluated": 0, **counts}
-            continue
-        if not mask.any():
-            results[task] = {"task": task, "skipped": f"no view of split {config.split!r} has a known label",
-                             "n_evaluated": 0, **counts}
-            continue
-        g = None if use_groups is None else use_groups[mask]
-        true, pred = true_all[mask], pred_all[mask]
-        res = evaluate_task(task, true, pred, baseline, groups=g, boot=config.bootstrap, threshold=thresholds[task])
-        res.update(counts)
-        if human_df is not None and task in human_df.columns:
-            ans = human_df[task].reindex(rows["view_id"].astype(str)).to_numpy()[mask]
-            have = np.isfinite(ans)
-            if have.any():
-                res["human"] = _human_block(task, true[have], pred[have], ans[have], baseline,
-                                            None if g is None else g[have], config, thresholds[task])
-        results[task] = res
+        groups_all = rows["pano_id"].astype(str).to_numpy() if "pano_id" in rows.columns else None
+        use_groups = groups_all if config.cluster != "none" else None
+        fig_dir = out / "figures"
+        results: dict[str, Any] = {}
+        figures: dict[str, list[str]] = {}
+        table = pd.DataFrame({"view_id": rows["view_id"].astype(str)})
+        if groups_all is not None:
+            table["pano_id"] = groups_all
+        lanes_proba = preds.get("num_lanes_proba")
+        for task in tasks:
+            info = BY_NAME[task]
+            _, n_unknown, n_na = task_rows(split_rows, task)
+            mask, _, _ = task_rows(rows, task)
+            true_all = rows[info.column].astype("Float64").to_numpy(dtype=np.float64, na_value=np.nan)
+            pred_all = np.asarray(preds[task], np.float64)
+            if task == "num_lanes" and lanes_proba is not None:  # a diverged head: NaN probabilities decode to a class
+                pred_all = np.where(np.isfinite(lanes_proba).all(axis=1), pred_all, np.nan)  # refused below, as others are
+            table[f"{task}_true"] = true_all
+            table[f"{task}_pred"] = pred_all
+            counts = {"n_unknown": n_unknown, "n_not_applicable": n_na}
+            try:
+                baseline = fit_baseline(train, task)
+            except InputError as exc:
+                results[task] = {"task": task, "skipped": str(exc), "n_evaluated": 0, **counts}
+                continue
+            if not mask.any():
+                results[task] = {"task": task, "skipped": f"no view of split {config.split!r} has a known label",
+                                 "n_evaluated": 0, **counts}
+                continue
+            g = None if use_groups is None else use_groups[mask]
+            true, pred = true_all[mask], pred_all[mask]
+            res = evaluate_task(task, true, pred, baseline, groups=g, boot=config.bootstrap, threshold=thresholds[task])
+            res.update(counts)
+            if human_df is not None and task in human_df.columns:
+                ans = human_df[task].reindex(rows["view_id"].astype(str)).to_numpy()[mask]
+                have = np.isfinite(ans)
+                if have.any():
+                    res["human"] = _human_block(task, true[have], pred[have], ans[have], baseline,
+                                                None if g is None else g[have], config, thresholds[task])
+            results[task] = res
+            if config.figures:
+                figures[task] = _task_figures(task, res, true, pred, baseline.predict(len(true)),
+                                              None if lanes_proba is None or task != "num_lanes" else lanes_proba[mask],
+                                              rows[mask].reset_index(drop=True), dataset, fig_dir, config)
+        if lanes_proba is not None:
+            for j, c in enumerate(NUM_LANES_CLASSES):
+                table[f"num_lanes_p{c}"] = lanes_proba[:, j]
         if config.figures:
-            figures[task] = _task_figures(task, res, true, pred, baseline.predict(len(true)),
-                                          None if lanes_proba is None or task != "num_lanes" else lanes_proba[mask],
-                                          rows[mask].reset_index(drop=True), dataset, fig_dir, config)
-    if lanes_proba is not None:
-        for j, c in enumerate(NUM_LANES_CLASSES):
-            table[f"num_lanes_p{c}"] = lanes_proba[:, j]
-    if config.figures:
-        figures["overview"] = _overview_figure(results, fig_dir, human=human_df is not None)
+            figures["overview"] = _overview_figure(results, fig_dir, human=human_df is not None)
 
-    evaluated = [r for r in results.values() if "skipped" not in r]
-    metrics = {
-        "afford_version": __version__,
-        "command": command or command_line(run_dir, dataset, out, config, human=human, baseline_dataset=baseline_dataset),
-        "split": config.split,
-        "config": asdict(config),
-        "bootstrap": evaluated[0]["bootstrap"] if evaluated else ("pano" if use_groups is not None else "view"),
-        "run": {"path": str(run_dir), "which": config.which, "config": run_config, "tasks": list(tasks),
-                "checkpoint_sha256": ckpt_sha, "input_size": int(run.input_size),
-                "epoch": getattr(run, "epoch", None), "step": getattr(run, "step", None)},
-        "dataset": {"path": str(dataset), "views_sha256": views_sha, "split_config": _split_config(dataset),
-                    "n_split": len(split_rows),
-                    "n_split_labelled": len(rows),
-                    "n_panoramas": None if groups_all is None else int(len(set(groups_all)))},
-        "baseline_dataset": str(base_src),
-        "n_baseline_train": len(train),
-        "same_dataset_as_training": views_sha in _flat_strings(run_config),
-        "training_overlap": training_overlap(run_config, run_dir, rows),
-        "tasks": results,
-        "figures": figures,
-        "thresholds": {t: thresholds[t] for t in tasks if BY_NAME[t].kind == "binary"},
-        "threshold_source": threshold_note,
-    }
-    if human_df is not None:
-        matched = int(human_df.index.isin(rows["view_id"].astype(str)).sum())
-        metrics["human"] = {"path": str(human), "n_rows": len(human_df), "n_in_split": matched}
-    written = {out / f for group in figures.values() for f in group}
-    for stale in fig_dir.glob("*.png"):  # from an earlier evaluation into the same folder
-        if stale not in written:
-            stale.unlink()
-    with atomic_path(out / "predictions.parquet") as tmp:
-        table.to_parquet(tmp, index=False)
-    write_json_atomic(out / "metrics.json", metrics)
-    with atomic_open(out / "report.md", "w", encoding="utf-8") as f:
-        f.write(render_report(metrics))
-    shutil.rmtree(out / ".partial", ignore_errors=True)
-    shutil.rmtree(out / ".partial-val", ignore_errors=True)
-    return metrics
+        evaluated = [r for r in results.values() if "skipped" not in r]
+        metrics = {
+            "afford_version": __version__,
+            "command": command or command_line(run_dir, dataset, out, config, human=human, baseline_dataset=baseline_dataset),
+            "split": config.split,
+            "config": asdict(config),
+            "bootstrap": evaluated[0]["bootstrap"] if evaluated else ("pano" if use_groups is not None else "view"),
+            "run": {"path": str(run_dir), "which": config.which, "config": run_config, "tasks": list(tasks),
+                    "checkpoint_sha256": ckpt_sha, "input_size": int(run.input_size),
+                    "epoch": getattr(run, "epoch", None), "step": getattr(run, "step", None)},
+            "dataset": {"path": str(dataset), "views_sha256": views_sha, "split_config": _split_config(dataset),
+                        "n_split": len(split_rows),
+                        "n_split_labelled": len(rows),
+                        "n_panoramas": None if groups_all is None else int(len(set(groups_all)))},
+            "baseline_dataset": str(base_src),
+            "n_baseline_train": len(train),
+            "same_dataset_as_training": views_sha in _flat_strings(run_config),
+            "training_overlap": training_overlap(run_config, run_dir, rows),
+            "tasks": results,
+            "figures": figures,
+            "thresholds": {t: thresholds[t] for t in tasks if BY_NAME[t].kind == "binary"},
+            "threshold_source": threshold_note,
+        }
+        if human_df is not None:
+            matched = int(human_df.index.isin(rows["view_id"].astype(str)).sum())
+            metrics["human"] = {"path": str(human), "n_rows": len(human_df), "n_in_split": matched}
+        written = {out / f for group in figures.values() for f in group}
+        for stale in fig_dir.glob("*.png"):  # from an earlier evaluation into the same folder
+            if stale not in written:
+                stale.unlink()
+        with atomic_path(out / "predictions.parquet") as tmp:
+            table.to_parquet(tmp, index=False)
+        write_json_atomic(out / "metrics.json", metrics)
+        with atomic_open(out / "report.md", "w", encoding="utf-8") as f:
+            f.write(render_report(metrics))
+        shutil.rmtree(out / ".partial", ignore_errors=True)
+        shutil.rmtree(out / ".partial-val", ignore_errors=True)
+        return metrics

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import atomic_path, check_out_file, remove_stale_temps, sha256_file
+from afford._io import atomic_path, check_out_file, job_lock, remove_stale_temps, sha256_file
 
 REQUIRED_VIEW_COLUMNS = ("view_id", "lat", "lon", "heading_deg")
 OPTIONAL_VIEW_COLUMNS = ("travel_heading_deg",)
@@ -162,22 +162,24 @@ def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | 
     """
     path = check_table_path(path, option="the labels file")
     suffix = _suffix(path)
-    remove_stale_temps(path.parent, (path.name, path.name + ".config.json"))  # of writes a kill cut short
-    if suffix == ".csv":
-        with atomic_path(path) as tmp:
-            labels.to_csv(tmp, index=False, float_format="%.2f", na_rep="")
+    # another job writing this file would delete this one's temporaries (a kill's are removed below)
+    with job_lock(path.parent / f".{path.name}.lock", "another job is writing this labels file; wait for it or use another --out"):
+        remove_stale_temps(path.parent, (path.name, path.name + ".config.json"))  # of writes a kill cut short
+        if suffix == ".csv":
+            with atomic_path(path) as tmp:
+                labels.to_csv(tmp, index=False, float_format="%.2f", na_rep="")
+                if config is not None:
+                    with atomic_path(_config_path(path)) as ctmp:
+                        stamped = {**config, "labels_sha256": sha256_file(tmp)}
+                        ctmp.write_text(json.dumps(stamped, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        else:
+            table = pa.Table.from_pandas(labels, preserve_index=False)
             if config is not None:
-                with atomic_path(_config_path(path)) as ctmp:
-                    stamped = {**config, "labels_sha256": sha256_file(tmp)}
-                    ctmp.write_text(json.dumps(stamped, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    else:
-        table = pa.Table.from_pandas(labels, preserve_index=False)
-        if config is not None:
-            meta = dict(table.schema.metadata or {})
-            meta[b"afford.label"] = json.dumps(config, sort_keys=True).encode()
-            table = table.replace_schema_metadata(meta)
-        with atomic_path(path) as tmp:
-            pq.write_table(table, tmp)
+                meta = dict(table.schema.metadata or {})
+                meta[b"afford.label"] = json.dumps(config, sort_keys=True).encode()
+                table = table.replace_schema_metadata(meta)
+            with atomic_path(path) as tmp:
+                pq.write_table(table, tmp)
     return path
 
 

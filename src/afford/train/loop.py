@@ -48,7 +48,7 @@ from rich.console import Console
 from torch import nn
 
 from afford._errors import InputError
-from afford._io import atomic_open, check_out_dir, remove_stale_temps
+from afford._io import atomic_open, check_out_dir, job_lock, remove_stale_temps
 from afford.dataset.reader import ImageCache, label_arrays, read_views, views_hash
 from afford.models import AffordanceModel, model_entry
 from afford.train.augment import build_augmentation
@@ -139,6 +139,17 @@ def train(
     """
     console = console or Console(stderr=True)
     check_out_dir(out_dir)  # a file there (or above) was a FileExistsError traceback after reading the dataset
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes the run folder
+        return _train(dataset_dir, config, out_dir, resume, console, progress, on_step)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    # a second job (a --resume in another terminal) would delete this one's checkpoint temporaries and
+    # write its own into the same files
+    with job_lock(Path(out_dir) / ".train.lock", "another training is writing this run folder; wait for it or use another --out"):
+        return _train(dataset_dir, config, out_dir, resume, console, progress, on_step)
+
+
+def _train(dataset_dir, config, out_dir, resume, console, progress, on_step) -> TrainResult:
+    """The body of :func:`train`, run while rank 0 holds the run folder's lock."""
     deadline = None if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
     stored = Path(out_dir) / "config.json"
     if resume and config.precision == "auto" and stored.is_file():
