@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import sha256_file, write_json_atomic
+from afford._io import remove_stale_temps, sha256_file, write_json_atomic
 from afford.label.affordances import BY_NAME, TASK_NAMES
 
 REQUIRED_COLUMNS = ("view_id", "image", "status")
@@ -287,6 +287,7 @@ class ImageCache:
         record = self.path.with_name(self.path.name + ".progress.json")
         n, shape = len(self.views), (len(self.views), 3, self.size, self.size)
         done = 0
+        remove_stale_temps(self.path.parent, (record.name,))  # a kill's, cut short while recording progress
         if partial.is_file() and record.is_file():
             state = json.loads(record.read_text())
             if state.get("shape") == list(shape):

@@ -323,7 +323,10 @@ def _read_panoramas(root: Path, *, need_split: bool = False) -> tuple[Path, pd.D
     return path, views, panos
 
 
-def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, config: dict) -> dict[str, dict]:
+def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, config: dict,
+                 own: tuple[str, ...] = ()) -> dict[str, dict]:
+    """Write the split column and ``split.json`` into ``root``; ``own``: more files of ``root`` whose
+    temporaries a kill may have left (a light copy's ``dataset.json``)."""
     views["split"] = views["pano_id"].map(sides).astype("string")
     table = pa.Table.from_pandas(views, preserve_index=False)
     counts = {
@@ -332,7 +335,7 @@ def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, 
         "shared_ways": _shared_ways(views),
     }
     with job_lock(root / ".split.lock", "another split is writing this dataset; wait for it"):
-        remove_stale_temps(root, (path.name, "split.json"))  # of writes a kill cut short (a views table's is its size)
+        remove_stale_temps(root, (path.name, "split.json", *own))  # of writes a kill cut short (a views table's is its size)
         with atomic_path(path) as tmp:
             pq.write_table(table, tmp)
             views_sha256 = sha256_file(tmp)  # this table's, whatever another job renames into place later
@@ -373,7 +376,8 @@ def _write_split_to(root: Path, path: Path, views: pd.DataFrame, sides: pd.Serie
     if into is None:
         return _write_split(root, path, views, sides, config)
     target = _light_copy(root, Path(into))
-    return _write_split(target, target / "views.parquet", views, sides, {**config, "copy_of": str(root.resolve())})
+    return _write_split(target, target / "views.parquet", views, sides, {**config, "copy_of": str(root.resolve())},
+                        own=("dataset.json",))
 
 
 def _light_copy(root: Path, into: Path) -> Path:

@@ -709,14 +709,19 @@ def crawl(
             stopped, problem = "error", (str(exc) if isinstance(exc, AffordError) else type(exc).__name__)
             raise
         finally:
-            write_sidecars(state)
-            counts = state.counts()
-            by_reason = state.failed_by_reason()
-            summary = {"job": state.job, "config": asdict(config), "counts": counts, "failed_by_reason": by_reason,
-                       "status": stopped}
-            if problem is not None:
-                summary["error"] = problem
-            write_json_atomic(out_dir / SUMMARY_FILE, summary)
+            try:
+                write_sidecars(state)  # seconds for a big crawl: a Ctrl-C may land here
+            except KeyboardInterrupt:
+                stopped = "interrupted"
+                raise
+            finally:  # the summary says how the run ended, also when the sidecar write was cut short
+                counts = state.counts()
+                by_reason = state.failed_by_reason()
+                summary = {"job": state.job, "config": asdict(config), "counts": counts,
+                           "failed_by_reason": by_reason, "status": stopped}
+                if problem is not None:
+                    summary["error"] = problem
+                write_json_atomic(out_dir / SUMMARY_FILE, summary)
     return CrawlReport(out_dir, counts["done"], counts["failed"], counts["pending"], by_reason,
                        downloaded, verified, stopped)
 
