@@ -54,6 +54,19 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
+#: What ``flock`` raises on a file system that has no locks (NFS without lockd, Lustre mounted
+#: ``noflock``): the job then runs unlocked, as where ``fcntl`` is missing, with a warning.
+NO_FLOCK_ERRNOS = frozenset(e for e in (errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP, getattr(errno, "ENOTSUP", None),
+                                        errno.EINVAL) if e is not None)
+
+
+def warn_no_flock(lock_path: Path, exc: OSError) -> None:
+    import logging
+
+    logging.getLogger("afford").warning("%s: the file system refuses locks (%s); running without one, so keep "
+                                        "other jobs off this output", lock_path.parent, exc.strerror or exc)
+
+
 @contextlib.contextmanager
 def job_lock(lock_path: str | Path, busy: str) -> Iterator[None]:
     """Hold an exclusive ``flock`` on ``lock_path`` while a job writes what it guards; raise
@@ -82,6 +95,10 @@ def job_lock(lock_path: str | Path, busy: str) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise InputError(busy, path=lock_path.parent) from None
+        except OSError as exc:
+            if exc.errno not in NO_FLOCK_ERRNOS:
+                raise
+            warn_no_flock(lock_path, exc)
         yield
     finally:
         os.close(fd)  # releases the lock

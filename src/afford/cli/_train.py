@@ -67,9 +67,12 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
         from rich.table import Table
 
+        from afford._errors import InputError
         from afford.label.affordances import TASK_NAMES
         from afford.models import list_models, model_entry, model_stats
 
+        if input_size is not None and input_size < 1:
+            raise InputError(f"--input-size must be a positive number of pixels, not {input_size}")
         table = Table(title="afford models (GFLOPs = 2 x multiply-accumulates, one image, forward)")
         for col in ("model", "input", "params (7 tasks)", "params (1 output)", "GFLOPs", "note"):
             table.add_column(col, justify="left" if col in ("model", "note") else "right")

@@ -22,7 +22,13 @@ import numpy as np
 import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
-from afford._io import remove_stale_temps, sha256_file, write_json_atomic
+from afford._io import (
+    NO_FLOCK_ERRNOS,
+    remove_stale_temps,
+    sha256_file,
+    warn_no_flock,
+    write_json_atomic,
+)
 from afford.label.affordances import BY_NAME, TASK_NAMES
 
 REQUIRED_COLUMNS = ("view_id", "image", "status")
@@ -337,6 +343,12 @@ def _shared_hold(lock_path: Path):
     f = open(lock_path, "a+")
     try:
         fcntl.flock(f, fcntl.LOCK_SH)
+    except OSError as exc:
+        f.close()
+        if exc.errno not in NO_FLOCK_ERRNOS:
+            raise
+        warn_no_flock(lock_path, exc)
+        return None
     except BaseException:
         f.close()
         raise
@@ -357,6 +369,12 @@ def _exclusive(lock_path: Path, *, wait: bool = True):
             fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         except BlockingIOError:
             yield False
+            return
+        except OSError as exc:
+            if exc.errno not in NO_FLOCK_ERRNOS:
+                raise
+            warn_no_flock(lock_path, exc)
+            yield wait  # a build goes ahead; a stale version is kept (nobody can say it is unused)
             return
         try:
             yield True

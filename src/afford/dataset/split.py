@@ -334,14 +334,13 @@ def _write_split(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, 
         "views": {k: int(v) for k, v in views["split"].value_counts().sort_index().items()},
         "shared_ways": _shared_ways(views),
     }
-    with job_lock(root / ".split.lock", "another split is writing this dataset; wait for it"):
-        remove_stale_temps(root, (path.name, "split.json", *own))  # of writes a kill cut short (a views table's is its size)
-        with atomic_path(path) as tmp:
-            pq.write_table(table, tmp)
-            views_sha256 = sha256_file(tmp)  # this table's, whatever another job renames into place later
-        # the views it describes: a kill between the two writes leaves an old split.json that no longer
-        # matches, which read_split_config then ignores
-        write_json_atomic(root / "split.json", {"config": config, "counts": counts, "views_sha256": views_sha256})
+    remove_stale_temps(root, (path.name, "split.json", *own))  # of writes a kill cut short (a views table's is its size)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+        views_sha256 = sha256_file(tmp)  # this table's, whatever another job renames into place later
+    # the views it describes: a kill between the two writes leaves an old split.json that no longer
+    # matches, which read_split_config then ignores
+    write_json_atomic(root / "split.json", {"config": config, "counts": counts, "views_sha256": views_sha256})
     return json.loads(json.dumps(counts))
 
 
@@ -373,16 +372,23 @@ def split_dataset(dataset_dir: str | Path, config: SplitConfig = SplitConfig(), 
 def _write_split_to(root: Path, path: Path, views: pd.DataFrame, sides: pd.Series, config: dict,
                     into: str | Path | None) -> dict[str, dict]:
     """:func:`_write_split` into ``root`` itself, or into a light copy of it at ``into`` (recording ``copy_of``)."""
+    busy = "another split is writing this {}; wait for it"
     if into is None:
-        return _write_split(root, path, views, sides, config)
-    target = _light_copy(root, Path(into))
-    return _write_split(target, target / "views.parquet", views, sides, {**config, "copy_of": str(root.resolve())},
-                        own=("dataset.json",))
+        with job_lock(root / ".split.lock", busy.format("dataset")):
+            return _write_split(root, path, views, sides, config)
+    into = Path(into)
+    check_out_dir(into, option="--into")
+    into.parent.mkdir(parents=True, exist_ok=True)
+    # beside the copy, not in it: taken before the copy is made or checked (a folder of the user's is left as it is)
+    with job_lock(into.parent / f".{into.name}.split.lock", busy.format("split copy")):
+        target = _light_copy(root, into)
+        return _write_split(target, target / "views.parquet", views, sides, {**config, "copy_of": str(root.resolve())},
+                            own=("dataset.json",))
 
 
 def _light_copy(root: Path, into: Path) -> Path:
-    """``into`` made (or found) as a split copy of dataset ``root``: ``images`` linked, ``dataset.json`` copied."""
-    check_out_dir(into, option="--into")
+    """``into`` (checked by the caller) made or found as a split copy of dataset ``root``: ``images`` linked,
+    ``dataset.json`` copied."""
     images = (root / "images").resolve()
     link = into / "images"
     if into.resolve() == root.resolve():

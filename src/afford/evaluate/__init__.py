@@ -305,13 +305,19 @@ def _refuse_tuning_on_evaluated(base_views: pd.DataFrame, rows: pd.DataFrame, ba
         )
 
 
+def _val_rows(views: pd.DataFrame) -> pd.DataFrame:
+    """The labelled (status ok) rows of the val split."""
+    if "split" not in views.columns:
+        return views.iloc[:0]
+    return views[(views["split"] == "val") & (views["status"] == "ok")].reset_index(drop=True)
+
+
 def _tune_thresholds(
     run: Any, views: pd.DataFrame, dataset: Path, out: Path, tasks: tuple[str, ...], key: dict[str, Any],
     batch_size: int,
 ) -> tuple[dict[str, float], str]:
     """Per binary task, :func:`best_threshold` on the ``val`` split of ``dataset`` (0.5 where val has one class)."""
-    val = views[(views["split"] == "val") & (views["status"] == "ok")].reset_index(drop=True) \
-        if "split" in views.columns else views.iloc[:0]
+    val = _val_rows(views)
     if val.empty:
         raise InputError("--threshold val needs labelled views in the val split", path=dataset)
     preds = _predict_split(run, val, dataset, out, key={**key, "split": "val", "tuning": str(dataset)},
@@ -604,6 +610,8 @@ def evaluate(
         )
     if config.threshold == "val":
         _refuse_tuning_on_evaluated(base_views, rows, base_src, config.split)
+        if _val_rows(base_views).empty:  # before minutes of predictions on the evaluated split
+            raise InputError("--threshold val needs labelled views in the val split", path=base_src)
     human_df = read_human(human) if human is not None else None
     run = loaded if loaded is not None else load_run(run_dir, which=config.which)
     tasks = tuple(t for t in TASK_NAMES if t in run.tasks)

@@ -162,6 +162,7 @@ def write_label_table(labels: pd.DataFrame, path: str | Path, *, config: dict | 
     """
     path = check_table_path(path, option="the labels file")
     suffix = _suffix(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # check_table_path allows a folder still to be made
     # another job writing this file would delete this one's temporaries (a kill's are removed below)
     with job_lock(path.parent / f".{path.name}.lock", "another job is writing this labels file; wait for it or use another --out"):
         remove_stale_temps(path.parent, (path.name, path.name + ".config.json"))  # of writes a kill cut short

@@ -154,7 +154,12 @@ class TrainConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise InputError(f"unknown config key(s) {', '.join(unknown)}", path=where)
-        return cls(**{**d, "tasks": tuple(d.get("tasks", TASK_NAMES))})
+        try:
+            return cls(**{**d, "tasks": tuple(d.get("tasks", TASK_NAMES))})
+        except InputError as exc:  # a bad value (another version's model name...): say which file holds it
+            if exc.path is not None or where is None:
+                raise
+            raise InputError(exc.reason, path=where) from None
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
@@ -162,7 +167,7 @@ class TrainConfig:
         path = Path(path)
         try:
             return cls.from_dict(json.loads(path.read_text()), where=path)
-        except (json.JSONDecodeError, TypeError) as exc:
+        except (json.JSONDecodeError, TypeError, UnicodeDecodeError) as exc:
             raise InputError(f"not a training config: {exc}", path=path) from exc
 
     def save(self, path: str | Path) -> None:

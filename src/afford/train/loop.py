@@ -34,6 +34,7 @@ import csv
 import io
 import math
 import os
+import shutil
 import signal
 import threading
 import time
@@ -54,7 +55,7 @@ from afford.models import AffordanceModel, model_entry
 from afford.train.augment import build_augmentation
 from afford.train.config import TrainConfig
 from afford.train.precise_bn import batchnorm_layers, calibration_rows, recompute_bn_stats
-from afford.train.run import build_model, load_checkpoint, save_checkpoint
+from afford.train.run import build_model, load_checkpoint, load_weights, save_checkpoint
 
 
 @dataclass
@@ -141,11 +142,18 @@ def train(
     check_out_dir(out_dir)  # a file there (or above) was a FileExistsError traceback after reading the dataset
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes the run folder
         return _train(dataset_dir, config, out_dir, resume, console, progress, on_step)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    # a second job (a --resume in another terminal) would delete this one's checkpoint temporaries and
-    # write its own into the same files
-    with job_lock(Path(out_dir) / ".train.lock", "another training is writing this run folder; wait for it or use another --out"):
-        return _train(dataset_dir, config, out_dir, resume, console, progress, on_step)
+    out = Path(out_dir)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        # a second job (a --resume in another terminal) would delete this one's checkpoint temporaries and
+        # write its own into the same files
+        with job_lock(out / ".train.lock", "another training is writing this run folder; wait for it or use another --out"):
+            return _train(dataset_dir, config, out_dir, resume, console, progress, on_step)
+    except BaseException:
+        if created and {p.name for p in out.iterdir()} <= {".train.lock"}:  # failed before writing anything
+            shutil.rmtree(out, ignore_errors=True)
+        raise
 
 
 def _train(dataset_dir, config, out_dir, resume, console, progress, on_step) -> TrainResult:
@@ -231,7 +239,12 @@ def _run_epochs(config, out, dataset_dir, console, show, on_step, deadline, dist
     _set_target_stats(model, labels, train_rows)
     pos = _Progress()
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
+        resume_keys = ("batch_in_epoch", "best_val", "history", "epoch_sums", "optimizer", "rng")
+        missing = [k for k in resume_keys if k not in ckpt]
+        if missing:  # a best.pt copied over last.pt, or one from another tool: not a state to resume
+            raise InputError(f"cannot resume from it: no {', '.join(missing)} (it is not a last.pt afford wrote)",
+                             path=out / "last.pt")
+        load_weights(model, ckpt, where=out / "last.pt")
         pos = _Progress(int(ckpt["epoch"]), int(ckpt["batch_in_epoch"]), int(ckpt["step"]), float(ckpt["best_val"]),
                         # the epoch's train-loss sums, every process's: rank 0 carries them on
                         list(ckpt["history"]), dict(ckpt["epoch_sums"]) if dist.rank == 0 else {})  # fmt: skip
@@ -394,6 +407,9 @@ def _cpu_fast_path() -> tuple[bool, bool]:
 def _prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> dict | None:
     """Create or check the run folder; return ``last.pt`` when resuming one that has it."""
     cfg_path = out / "config.json"
+    if not resume and not cfg_path.is_file() and any((out / f).is_file() for f in ("best.pt", "last.pt")):
+        raise InputError("holds checkpoints but no config.json: a fresh run would write over them; choose another "
+                         "--out (or restore config.json and pass --resume)", path=out)
     if cfg_path.is_file():
         if not resume:
             raise InputError("already holds a training run: pass --resume to continue it, or choose another --out", path=out)
@@ -435,7 +451,7 @@ def _init_from(model: AffordanceModel, config: TrainConfig) -> None:
     if source.is_dir() and not path.is_file() and len(config.tasks) == 1 and (source / config.tasks[0] / "best.pt").is_file():
         path = source / config.tasks[0] / "best.pt"  # a --single-task run folder: that task's model
     ckpt = load_checkpoint(path, config=config)
-    model.load_state_dict(ckpt["model"])
+    load_weights(model, ckpt, where=path)
 
 
 def _set_target_stats(model: AffordanceModel, labels, train_rows: np.ndarray) -> None:

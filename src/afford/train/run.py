@@ -21,6 +21,7 @@ on ``RUN`` combines them into one :class:`Run` whose model is a :class:`TaskEnse
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,14 +59,30 @@ def load_checkpoint(path: str | Path, *, config: TrainConfig | None = None) -> d
     if not path.is_file():
         raise DataNotFoundError("no such checkpoint", path=path)
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns (two lines) about foreign pickles before it fails
+            warnings.simplefilter("ignore", UserWarning)
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt or foreign pickle
         raise InputError(f"not an afford checkpoint ({_load_failure(exc)})", path=path) from exc
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise InputError("not an afford checkpoint (no 'model'/'config' entries)", path=path)
+    missing = [k for k in ("epoch", "step") if k not in ckpt]
+    if missing or not isinstance(ckpt["model"], dict):
+        what = f"no {'/'.join(repr(k) for k in missing)} entr{'ies' if len(missing) > 1 else 'y'}" if missing else "its 'model' is not a state dict"
+        raise InputError(f"not an afford checkpoint ({what})", path=path)
     if config is not None:
         check_compatible(TrainConfig.from_dict(ckpt["config"], where=path), config, where=path)
     return ckpt
+
+
+def load_weights(model: nn.Module, ckpt: dict[str, Any], *, where: str | Path) -> None:
+    """``model.load_state_dict(ckpt["model"])``, with weights that do not fit (missing, extra or
+    mis-shaped tensors: another afford version's model) one :class:`InputError` naming ``where``."""
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, TypeError, ValueError) as exc:
+        first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
+        raise InputError(f"the checkpoint's weights do not fit this afford's model ({first[:300]})", path=where) from None
 
 
 def _load_failure(exc: Exception) -> str:
@@ -216,5 +233,5 @@ def load_run(run_dir: str | Path, which: str = "best") -> Run:
                    min(r.step for r in members.values()))
     ckpt = load_checkpoint(root / f"{which}.pt", config=config)
     model = build_model(config)
-    model.load_state_dict(ckpt["model"])
+    load_weights(model, ckpt, where=root / f"{which}.pt")
     return Run(model.eval(), config, config.tasks, root, int(ckpt["epoch"]), int(ckpt["step"]))
