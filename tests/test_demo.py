@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("moderngl")
 
 
-def test_demo_runs_and_resumes(tmp_path, helsinki_pbf):
+def test_demo_runs_and_resumes(tmp_path, helsinki_pbf, needs_gl):
     from afford.cli._demo import run_demo
 
     out = tmp_path / "demo"

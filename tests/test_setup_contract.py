@@ -111,3 +111,35 @@ def test_a_venv_whose_creation_was_killed_before_pip_is_repaired_by_the_next_mak
     log = (tmp_path / "calls.log").read_text()
     assert "install --quiet torch==2.13.0" in log and "-r requirements.lock" in log
     assert (proj / ".venv" / ".installed").is_file()
+
+
+_NO_EGL_PLUGIN = '''
+import moderngl
+
+
+def _no_egl(*args, **kwargs):  # what glcontext raises where Mesa's libEGL is not installed
+    raise Exception("libEGL.so.1 not loaded")
+
+
+moderngl.create_standalone_context = _no_egl
+'''
+
+
+def test_make_test_skips_the_demo_test_where_there_is_no_egl_instead_of_failing(tmp_path):
+    # README: "Python 3.11 and make are all a fresh machine needs"; the renderer also needs Mesa's EGL
+    # (libegl1, libgl1-mesa-dri), and every renderer test takes the conftest `needs_gl` fixture to skip
+    # where it is missing, except test_demo.py::test_demo_runs_and_resumes, which only importorskips
+    # moderngl (a pip package, always there). Reproduced for real by hiding the library:
+    #   unshare -m sh -c 'for f in /usr/lib/x86_64-linux-gnu/libEGL.so*; do mount --bind /dev/null $f; done;
+    #     .venv/bin/python -m pytest -p no:xdist tests/test_demo.py tests/test_synth_render.py -rfs'
+    #   -> 17 renderer tests SKIPPED "no EGL OpenGL context", test_demo_runs_and_resumes FAILED with
+    #      RendererUnavailableError, so `make test` (and .ci/run) fails on such a machine.
+    (tmp_path / "s21c_no_egl.py").write_text(_NO_EGL_PLUGIN)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")]))}
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", "-p", "no:xdist", "-p", "no:cacheprovider", "-p", "s21c_no_egl", "-q",
+         "-rfs", "tests/test_demo.py::test_demo_runs_and_resumes"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+    )
+    tail = done.stdout.strip().splitlines()[-3:]
+    assert "1 skipped" in done.stdout and "failed" not in done.stdout, tail
