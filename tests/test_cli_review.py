@@ -41,17 +41,6 @@ def views_csv(tmp_path):
     return path
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A toy dataset and a one-epoch run on it (32 px)."""
-    from afford.dataset.synthetic import make_toy_dataset
-
-    root = tmp_path_factory.mktemp("trained")
-    ds = make_toy_dataset(root / "ds", 40, seed=0, size=32)
-    run = root / "run"
-    assert main(["train", str(ds), "--out", str(run), "--input-size", "32", "--epochs", "1", "--batch-size", "8",
-                 "--quiet"]) == 0
-    return ds, run
 
 
 # ------------------------------------------------------------------ outputs written over inputs

@@ -24,17 +24,12 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A toy dataset (40 views, 32 px) and a one-epoch afford-net run on it at 32 px."""
-    from afford.dataset.synthetic import make_toy_dataset
-
-    root = tmp_path_factory.mktemp("s21c")
-    ds = make_toy_dataset(root / "ds", 40, seed=0, size=32)
-    run = root / "run"
-    assert main(["train", str(ds), "--out", str(run), "--model", "afford-net", "--input-size", "32", "--epochs", "1",
-                 "--batch-size", "8", "--quiet"]) == 0
-    shutil.copy(ds / "images" / "toy000000_0.jpg", root / "view.jpg")
-    return ds, run, root / "view.jpg"
+def trained_view(trained):
+    """conftest's toy dataset and one-epoch run, and one of its views as an image to predict."""
+    ds, run = trained
+    image = run.parent / "view.jpg"
+    shutil.copy(ds / "images" / "toy000000_0.jpg", image)
+    return ds, run, image
 
 
 def _copy_run(run: Path, dst: Path) -> Path:
@@ -71,10 +66,10 @@ def _drop_first_weight(ckpt: dict) -> None:
 
 
 @pytest.mark.parametrize("command", ["predict", "export", "evaluate"])
-def test_a_checkpoint_missing_a_weight_is_one_line_naming_it(trained, tmp_path, capsys, command):
+def test_a_checkpoint_missing_a_weight_is_one_line_naming_it(trained_view, tmp_path, capsys, command):
     """best.pt whose state_dict lacks a tensor (a hand-pruned or foreign file): load_state_dict's
     RuntimeError escaped as a traceback from every command that loads a run."""
-    ds, run, image = trained
+    ds, run, image = trained_view
     bad = _copy_run(run, tmp_path / "run")
     _edit_checkpoint(bad / "best.pt", _drop_first_weight)
     argv = {
@@ -88,9 +83,9 @@ def test_a_checkpoint_missing_a_weight_is_one_line_naming_it(trained, tmp_path, 
     assert not (tmp_path / "rep" / "metrics.json").exists()
 
 
-def test_a_checkpoint_with_a_weight_this_version_does_not_know_is_one_line(trained, tmp_path, capsys):
+def test_a_checkpoint_with_a_weight_this_version_does_not_know_is_one_line(trained_view, tmp_path, capsys):
     """A best.pt from a newer afford (an extra head's tensor): 'Unexpected key(s)' was a traceback."""
-    _, run, image = trained
+    _, run, image = trained_view
     bad = _copy_run(run, tmp_path / "run")
 
     def newer(ckpt):
@@ -102,25 +97,25 @@ def test_a_checkpoint_with_a_weight_this_version_does_not_know_is_one_line(train
 
 
 @pytest.mark.parametrize("key", ["epoch", "step"])
-def test_a_checkpoint_without_its_epoch_or_step_is_one_line(trained, tmp_path, capsys, key):
+def test_a_checkpoint_without_its_epoch_or_step_is_one_line(trained_view, tmp_path, capsys, key):
     """load_checkpoint checks only 'model' and 'config'; load_run then read ckpt['epoch'] / ckpt['step']:
     KeyError traceback."""
-    _, run, image = trained
+    _, run, image = trained_view
     bad = _copy_run(run, tmp_path / "run")
     _edit_checkpoint(bad / "best.pt", lambda ckpt: ckpt.pop(key))
     assert "best.pt" in _one_error_line(["predict", bad, image], capsys)
 
 
-def test_a_checkpoint_whose_model_entry_is_not_a_state_dict_is_one_line(trained, tmp_path, capsys):
-    _, run, image = trained
+def test_a_checkpoint_whose_model_entry_is_not_a_state_dict_is_one_line(trained_view, tmp_path, capsys):
+    _, run, image = trained_view
     bad = _copy_run(run, tmp_path / "run")
     _edit_checkpoint(bad / "best.pt", lambda ckpt: ckpt.update(model=[1, 2, 3]))
     assert "best.pt" in _one_error_line(["predict", bad, image], capsys)
 
 
-def test_resume_from_a_last_pt_without_optimizer_state_is_one_line_and_keeps_the_run(trained, tmp_path, capsys):
+def test_resume_from_a_last_pt_without_optimizer_state_is_one_line_and_keeps_the_run(trained_view, tmp_path, capsys):
     """last.pt with weights but no 'optimizer' (e.g. saved by a notebook): KeyError traceback."""
-    ds, run, _ = trained
+    ds, run, _ = trained_view
     bad = _copy_run(run, tmp_path / "run")
     _edit_checkpoint(bad / "last.pt", lambda ckpt: ckpt.pop("optimizer"))
     before = hashlib.sha256((bad / "last.pt").read_bytes()).hexdigest()
@@ -130,16 +125,16 @@ def test_resume_from_a_last_pt_without_optimizer_state_is_one_line_and_keeps_the
     assert hashlib.sha256((bad / "last.pt").read_bytes()).hexdigest() == before
 
 
-def test_resume_from_a_last_pt_missing_a_weight_is_one_line(trained, tmp_path, capsys):
-    ds, run, _ = trained
+def test_resume_from_a_last_pt_missing_a_weight_is_one_line(trained_view, tmp_path, capsys):
+    ds, run, _ = trained_view
     bad = _copy_run(run, tmp_path / "run")
     _edit_checkpoint(bad / "last.pt", _drop_first_weight)
     assert "last.pt" in _one_error_line(["train", ds, "--out", bad, "--resume", "--input-size", "32", "--epochs", "2",
                                          "--batch-size", "8", "--quiet"], capsys)
 
 
-def test_init_from_a_checkpoint_missing_a_weight_is_one_line_and_leaves_no_run(trained, tmp_path, capsys):
-    ds, run, _ = trained
+def test_init_from_a_checkpoint_missing_a_weight_is_one_line_and_leaves_no_run(trained_view, tmp_path, capsys):
+    ds, run, _ = trained_view
     bad = _copy_run(run, tmp_path / "src")
     _edit_checkpoint(bad / "best.pt", _drop_first_weight)
     out = tmp_path / "ft"
@@ -149,10 +144,10 @@ def test_init_from_a_checkpoint_missing_a_weight_is_one_line_and_leaves_no_run(t
     assert not (out / "config.json").exists() and not (out / "last.pt").exists()
 
 
-def test_a_plain_pickle_as_best_pt_is_one_stderr_line(trained, tmp_path, capsys):
+def test_a_plain_pickle_as_best_pt_is_one_stderr_line(trained_view, tmp_path, capsys):
     """torch.load's weights-only unpickler warns (two lines of UserWarning) before it fails, so the
     'one line' rule broke for a best.pt written with pickle.dump."""
-    _, run, image = trained
+    _, run, image = trained_view
     bad = _copy_run(run, tmp_path / "run")
     (bad / "best.pt").write_bytes(pickle.dumps({"model": {}, "config": {}}, protocol=4))
     # pytest captures warnings instead of printing them: a warning raised here is what the CLI prints to stderr
@@ -166,19 +161,19 @@ def test_a_plain_pickle_as_best_pt_is_one_stderr_line(trained, tmp_path, capsys)
 # --------------------------------------------------------------------------- config.json
 
 
-def test_a_config_json_that_is_not_utf8_is_one_line(trained, tmp_path, capsys):
+def test_a_config_json_that_is_not_utf8_is_one_line(trained_view, tmp_path, capsys):
     """TrainConfig.load caught JSONDecodeError and TypeError only: UnicodeDecodeError was a traceback."""
-    _, run, image = trained
+    _, run, image = trained_view
     bad = _copy_run(run, tmp_path / "run")
     (bad / "config.json").write_bytes(b"\xff\xfe\x00\x00 not json")
     assert "config.json" in _one_error_line(["predict", bad, image], capsys)
 
 
-def test_a_config_json_naming_a_model_this_version_lacks_names_the_file(trained, tmp_path, capsys):
+def test_a_config_json_naming_a_model_this_version_lacks_names_the_file(trained_view, tmp_path, capsys):
     """A run from a newer afford (a model registered there, not here): the line read "unknown model
     'afford-net-v2'; available: ..." without the file, as if a --model option were wrong (predict has
     none). TrainConfig.__post_init__'s InputError is not given the path in from_dict/load."""
-    _, run, image = trained
+    _, run, image = trained_view
     bad = _copy_run(run, tmp_path / "run")
     cfg = json.loads((bad / "config.json").read_text())
     cfg["model"] = "afford-net-v2"
@@ -210,11 +205,11 @@ def test_train_on_a_missing_dataset_creates_no_run_folder(tmp_path, capsys):
     assert not out.exists(), sorted(p.name for p in out.iterdir())
 
 
-def test_evaluate_threshold_val_without_val_rows_fails_before_predicting(trained, tmp_path, capsys):
+def test_evaluate_threshold_val_without_val_rows_fails_before_predicting(trained_view, tmp_path, capsys):
     """`--threshold val` on a dataset without val rows is knowable from views.parquet alone, but was
     checked only after the whole evaluated split had been predicted: exit 2 came with a new --out
     folder holding .partial/ chunks (and, on a real split, the minutes of prediction spent)."""
-    ds, run, _ = trained
+    ds, run, _ = trained_view
     d = tmp_path / "ds"
     shutil.copytree(ds, d, ignore=shutil.ignore_patterns(".cache"))
     views = pd.read_parquet(d / "views.parquet")
@@ -227,11 +222,11 @@ def test_evaluate_threshold_val_without_val_rows_fails_before_predicting(trained
     assert not out.exists(), sorted(p.name for p in out.rglob("*"))
 
 
-def test_train_without_resume_does_not_overwrite_checkpoints_of_a_folder_without_config(trained, tmp_path, capsys):
+def test_train_without_resume_does_not_overwrite_checkpoints_of_a_folder_without_config(trained_view, tmp_path, capsys):
     """A run folder whose config.json is gone (deleted, or best.pt copied in by hand) still holds a
     trained best.pt; `afford train` without --resume trained from scratch and wrote over it. The
     "already holds a training run" refusal looks at config.json only."""
-    ds, run, _ = trained
+    ds, run, _ = trained_view
     folder = _copy_run(run, tmp_path / "run")
     (folder / "config.json").unlink()
     before = hashlib.sha256((folder / "best.pt").read_bytes()).hexdigest()
