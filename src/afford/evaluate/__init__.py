@@ -381,7 +381,8 @@ def _human_block(
     return {"n": n, "metrics": metrics}
 
 
-def _fmt_label(task: str, v: float) -> str:
+def _fmt_label(task: str, v: float, threshold: float | None = None) -> str:
+    """A label or prediction for a caption; a binary probability with ``threshold`` as its class and p."""
     kind = BY_NAME[task].kind
     if kind == "angle":
         return f"{v:.1f}°"
@@ -389,7 +390,9 @@ def _fmt_label(task: str, v: float) -> str:
         return f"{v:.1f} m"
     if kind == "ordinal":
         return f"{int(v)}"
-    return f"{v:.2f}"
+    if threshold is None:  # a true label
+        return f"{int(round(v))}"
+    return f"{int(v >= threshold)} (p {v:.2f})"
 
 
 def _distinct(order: np.ndarray, groups: np.ndarray | None, k: int) -> list[int]:
@@ -411,6 +414,7 @@ def _distinct(order: np.ndarray, groups: np.ndarray | None, k: int) -> list[int]
 def _task_figures(
     task: str, res: dict[str, Any], true: np.ndarray, pred: np.ndarray, base_pred: np.ndarray,
     lanes_proba: np.ndarray | None, rows: pd.DataFrame, dataset: Path, fig_dir: Path, cfg: EvaluateConfig,
+    threshold: float = 0.5,
 ) -> list[str]:
     from afford.evaluate import figures as F
     from afford.evaluate.predict import read_image_chw
@@ -422,8 +426,12 @@ def _task_figures(
         limits = (-180.0, 180.0) if info.kind == "angle" else None
         if info.kind == "ordinal":
             limits = (0.5, 3.5)
+        shown = pred
+        if info.kind == "angle":  # each prediction at the true angle plus its wrapped error: 179 vs -179 sits by the line
+            shown = true + wrap_deg(pred - true, decimals=None)
+            limits = (-180.0, 180.0) if not len(shown) else (min(-180.0, float(shown.min())), max(180.0, float(shown.max())))
         files.append(F.scatter_pred_true(
-            true, pred, fig_dir / f"{task}_scatter.png", title=title, unit=info.unit, limits=limits,
+            true, shown, fig_dir / f"{task}_scatter.png", title=title, unit=info.unit, limits=limits,
             jitter=0.15 if info.kind == "ordinal" else 0.0, seed=cfg.seed,
         ))
         files.append(F.error_histogram(
@@ -448,8 +456,8 @@ def _task_figures(
             items = []
             for i in idx:
                 image = read_image_chw(dataset / str(rows["image"].iloc[i])).transpose(1, 2, 0)
-                items.append((image, f"{rows['view_id'].iloc[i]}\ntrue {_fmt_label(task, true[i])} "
-                                     f"pred {_fmt_label(task, pred[i])}"))
+                shown = _fmt_label(task, pred[i], threshold if info.kind == "binary" else None)
+                items.append((image, f"{rows['view_id'].iloc[i]}\ntrue {_fmt_label(task, true[i])} pred {shown}"))
             grid.append((label, items))
         files.append(F.examples_grid(grid, fig_dir / f"{task}_examples.png", title=f"{title}: best and worst"))
     return [str(f.relative_to(fig_dir.parent)) for f in files]
@@ -458,7 +466,8 @@ def _task_figures(
 def _overview_figure(tasks: dict[str, Any], fig_dir: Path, *, human: bool) -> list[str]:
     from afford.evaluate import figures as F
 
-    done = [t for t in TASK_NAMES if t in tasks and "skipped" not in tasks[t]]
+    # a task whose views are all one class has no accuracy to show (the report says "not scoreable")
+    done = [t for t in TASK_NAMES if t in tasks and "skipped" not in tasks[t] and "unscoreable" not in tasks[t]]
     if not done:
         return []
     if human:
@@ -482,7 +491,8 @@ def _overview_figure(tasks: dict[str, Any], fig_dir: Path, *, human: bool) -> li
             bars["baseline"].append((mm["baseline"]["value"], mm["baseline"]["ci"]))
             if human:
                 bars["human"].append((None, None))
-    title = "accuracy per affordance" + (" on the views with human answers" if human else "")
+    title = ("plain accuracy per affordance" + (" on the views with human answers" if human else "")
+             + "\n(the verdicts of DH, IA, WW, BL use balanced accuracy, which class shares do not move)")
     path = F.accuracy_bars(names, bars, fig_dir / "accuracy_bars.png", title=title,
                            ylabel="accuracy (HA, ID: share within tolerance)")
     return [str(path.relative_to(fig_dir.parent))]
@@ -679,7 +689,8 @@ def evaluate(
             if config.figures:
                 figures[task] = _task_figures(task, res, true, pred, baseline.predict(len(true)),
                                               None if lanes_proba is None or task != "num_lanes" else lanes_proba[mask],
-                                              rows[mask].reset_index(drop=True), dataset, fig_dir, config)
+                                              rows[mask].reset_index(drop=True), dataset, fig_dir, config,
+                                              threshold=thresholds.get(task, 0.5))
         if lanes_proba is not None:
             for j, c in enumerate(NUM_LANES_CLASSES):
                 table[f"num_lanes_p{c}"] = lanes_proba[:, j]

@@ -94,13 +94,14 @@ def confusion_figure(matrix: Sequence[Sequence[int]], classes: Sequence[int], pa
     """Confusion matrix, colour = share of the true class (row-normalised), text = count and share."""
     cm = np.asarray(matrix, np.float64)
     rows = cm.sum(axis=1, keepdims=True)
-    share = np.divide(cm, rows, out=np.zeros_like(cm), where=rows > 0)
+    share = np.divide(cm, rows, out=np.full_like(cm, np.nan), where=rows > 0)  # a class with no views: no share
     fig = Figure(figsize=(3.2 + 0.4 * len(classes), 3.0 + 0.4 * len(classes)), layout="constrained")
     ax = fig.add_subplot()
-    im = ax.imshow(share, vmin=0, vmax=1, cmap="Blues")
+    im = ax.imshow(np.ma.masked_invalid(share), vmin=0, vmax=1, cmap="Blues")
     for i in range(cm.shape[0]):
         for j in range(cm.shape[1]):
-            ax.text(j, i, f"{int(cm[i, j])}\n{share[i, j]:.0%}", ha="center", va="center",
+            text = f"{int(cm[i, j])}\nno views" if np.isnan(share[i, j]) else f"{int(cm[i, j])}\n{share[i, j]:.0%}"
+            ax.text(j, i, text, ha="center", va="center",
                     color="white" if share[i, j] > 0.6 else "black", fontsize=8)
     ticks = range(len(classes))
     ax.set_xticks(ticks, [str(c) for c in classes])
