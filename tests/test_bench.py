@@ -97,6 +97,6 @@ def test_osm_bench_reads_the_same_roads_each_way():
     console = Console(file=io.StringIO(), width=200)
     _bench("bench_osm").run(console, quick=True)
     text = console.file.getvalue()
-    assert "9,650 ways, 292 km of road" in text and "965 ways kept" in text
+    assert "9,650 ways, 262 km of road" in text and "965 ways kept" in text
     assert "7,250 ways (no highway=service), no graph" in text  # the two readers' counts side by side
     assert "failed" not in text and "not finished" not in text

@@ -225,7 +225,7 @@ def test_empty_pbf(tmp_path):
 
 def test_real_maps_load(sf_overpass, helsinki_pbf, shared_data):
     sf = RoadNetwork.from_file(sf_overpass)
-    assert sf.summary()["ways"] == 914  # of its 943 highway ways (osmnx had already dropped driveways)
+    assert sf.summary()["ways"] == 912  # of its 943 highway ways (osmnx had already dropped driveways; 2 access=no)
     hel = RoadNetwork.from_file(helsinki_pbf)
     assert hel.summary()["junctions"] > 100
     for name in ("West-Oakland_2016.osm.bz2", "West-Oakland_small.osm.bz2"):

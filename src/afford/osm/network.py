@@ -47,7 +47,13 @@ DRIVABLE_HIGHWAYS = frozenset(
         "tertiary_link",
     }
 )
-EXCLUDED_SERVICE = frozenset({"parking_aisle", "driveway", "drive-through"})
+EXCLUDED_SERVICE = frozenset({"parking_aisle", "driveway", "drive-through", "emergency_access"})
+#: Access keys that can close a road to cars, most specific first: the first one present decides
+#: (OSM wiki, Key:access: ``access=no`` + ``motor_vehicle=yes`` is open to cars, ``access=yes`` +
+#: ``motor_vehicle=no`` closed), as osmnx's and pyrosm's driving networks read them.
+CAR_ACCESS_KEYS = ("motorcar", "motor_vehicle", "vehicle", "access")
+#: Values of that key that bar a private car (``private``, ``destination``, ``delivery`` let some cars in).
+CAR_FORBIDDEN = frozenset({"no", "agricultural", "forestry", "agricultural;forestry"})
 
 JUNCTION, DEAD_END, LOOP = 0, 1, 2
 
@@ -64,17 +70,23 @@ class RoadConfig:
         ``service`` values excluded even on drivable classes.
     exclude_areas
         Drop ways tagged ``area=yes`` (squares and plazas drawn as closed ways).
+    exclude_car_forbidden
+        Drop ways closed to private cars: the most specific of :data:`CAR_ACCESS_KEYS` present says
+        one of :data:`CAR_FORBIDDEN` (a bus-only street, ``access=no``).
     """
 
     drivable_highways: frozenset[str] = DRIVABLE_HIGHWAYS
     excluded_service: frozenset[str] = EXCLUDED_SERVICE
     exclude_areas: bool = True
+    exclude_car_forbidden: bool = True
 
     def is_drivable(self, tags: dict[str, str]) -> bool:
         """True if a way with these tags belongs to the drivable network."""
         if tags.get("highway") not in self.drivable_highways:
             return False
         if self.exclude_areas and tags.get("area") == "yes":
+            return False
+        if self.exclude_car_forbidden and car_access(tags) in CAR_FORBIDDEN:
             return False
         return tags.get("service") not in self.excluded_service
 
@@ -83,7 +95,18 @@ class RoadConfig:
             "drivable_highways": sorted(self.drivable_highways),
             "excluded_service": sorted(self.excluded_service),
             "exclude_areas": self.exclude_areas,
+            "exclude_car_forbidden": self.exclude_car_forbidden,
         }
+
+
+def car_access(tags: dict[str, str]) -> str | None:
+    """The access value that applies to a private car: the most specific of :data:`CAR_ACCESS_KEYS`
+    present, lower-cased (``None``: no access tag)."""
+    for key in CAR_ACCESS_KEYS:
+        value = tags.get(key)
+        if value is not None and value.strip():
+            return value.strip().lower()
+    return None
 
 
 @dataclass(eq=False)

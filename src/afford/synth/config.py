@@ -17,7 +17,7 @@ from afford._errors import InputError
 
 WEATHERS: tuple[str, ...] = ("clear", "overcast", "fog", "dusk")
 MARKINGS: tuple[str, ...] = ("us", "eu", "fi")
-RENDERER_VERSION = 5  # bump when the same config would give different pixels (5: headings near bends)
+RENDERER_VERSION = 6  # bump when the same config would give different pixels (5: headings near bends; 6: roads closed to cars are not drawn as drivable)
 
 
 @dataclass(frozen=True)
