@@ -30,7 +30,7 @@ def test_two_jobs_starting_together_on_a_new_cache_both_start_and_share_one_buil
 
     ds = make_toy_dataset(tmp_path / "d", 6, seed=2, size=32)
     both_hold_shared = threading.Barrier(2, timeout=5)
-    original = reader._shared_hold
+    original = reader.shared_lock
 
     def hold(lock_path):
         f = original(lock_path)
@@ -40,7 +40,7 @@ def test_two_jobs_starting_together_on_a_new_cache_both_start_and_share_one_buil
             pass
         return f
 
-    monkeypatch.setattr(reader, "_shared_hold", hold)
+    monkeypatch.setattr(reader, "shared_lock", hold)
     caches: list = []
     errors: list = []
 

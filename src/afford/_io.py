@@ -11,6 +11,7 @@ import errno
 import glob
 import hashlib
 import json
+import logging
 import os
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -54,54 +55,78 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
-#: What ``flock`` raises on a file system that has no locks (NFS without lockd, Lustre mounted
-#: ``noflock``): the job then runs unlocked, as where ``fcntl`` is missing, with a warning.
-NO_FLOCK_ERRNOS = frozenset(e for e in (errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP, getattr(errno, "ENOTSUP", None),
-                                        errno.EINVAL) if e is not None)
+# Advisory POSIX ``flock`` locks. Lock files are never deleted: a job may hold one open, and a new file by
+# that name would be a second, unrelated lock. Where no lock can be taken (no ``fcntl``; a folder no job can
+# write; a file system that refuses locks: NFS without lockd, Lustre mounted ``noflock``) a job runs unlocked.
+_NO_FLOCK_ERRNOS = frozenset(e for e in (errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP, getattr(errno, "ENOTSUP", None),
+                                         errno.EINVAL) if e is not None)
+_UNWRITABLE_ERRNOS = frozenset({errno.EACCES, errno.EPERM, errno.EROFS})
 
 
-def warn_no_flock(lock_path: Path, exc: OSError) -> None:
-    import logging
+def _lock_file(lock_path: Path, *, shared: bool = False, wait: bool = True) -> int | None:
+    """An open descriptor of ``lock_path`` holding a shared or exclusive ``flock``; ``None`` where no lock
+    can be had. Raises ``BlockingIOError`` without ``wait`` when another job holds it."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    try:
+        fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o644)
+    except OSError as exc:
+        if exc.errno in _UNWRITABLE_ERRNOS:  # a folder no job can write: nothing to guard
+            return None
+        raise InputError(f"cannot create a lock file ({exc.strerror or exc})", path=lock_path) from None
+    try:
+        fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | (0 if wait else fcntl.LOCK_NB))
+    except OSError as exc:
+        os.close(fd)
+        if isinstance(exc, BlockingIOError) or exc.errno not in _NO_FLOCK_ERRNOS:
+            raise
+        logging.getLogger("afford").warning("%s: the file system refuses locks (%s); running without one, so keep "
+                                            "other jobs off this output", lock_path.parent, exc.strerror or exc)
+        return None
+    return fd
 
-    logging.getLogger("afford").warning("%s: the file system refuses locks (%s); running without one, so keep "
-                                        "other jobs off this output", lock_path.parent, exc.strerror or exc)
+
+def shared_lock(lock_path: str | Path) -> IO[bytes] | None:
+    """Take a shared ``flock`` on ``lock_path`` (several jobs may hold one; an exclusive one waits for them
+    all). Returns the open lock file: the lock lasts until it is closed or collected. ``None`` where no lock
+    can be had."""
+    fd = _lock_file(Path(lock_path), shared=True)
+    return None if fd is None else os.fdopen(fd, "rb", buffering=0)
+
+
+@contextlib.contextmanager
+def exclusive_lock(lock_path: str | Path, *, wait: bool = True, unlocked: bool = True) -> Iterator[bool]:
+    """Hold an exclusive ``flock`` on ``lock_path`` and yield True; without ``wait``, yield False at once when
+    another job holds it. Where no lock can be had, yield ``unlocked``: True lets a job go ahead, False keeps
+    a caller from deleting what another job may be using."""
+    try:
+        fd = _lock_file(Path(lock_path), wait=wait)
+    except BlockingIOError:
+        yield False
+        return
+    if fd is None:
+        yield unlocked
+        return
+    try:
+        yield True
+    finally:
+        os.close(fd)  # releases the lock
 
 
 @contextlib.contextmanager
 def job_lock(lock_path: str | Path, busy: str) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``lock_path`` while a job writes what it guards; raise
+    """Hold an exclusive lock on ``lock_path`` while a job writes what it guards; raise
     :class:`InputError` with ``busy`` at once when another job holds it.
 
     Two jobs writing one folder (two terminals, a relaunched cluster job) would otherwise delete each
-    other's temporary files (:func:`remove_stale_temps` clears a kill's) or mix their outputs. The lock
-    file is left in place: removing it while another job opens it would make two locks of one name.
-    No lock where ``fcntl`` is unavailable.
+    other's temporary files (:func:`remove_stale_temps` clears a kill's) or mix their outputs.
     """
-    try:
-        import fcntl
-    except ImportError:
+    with exclusive_lock(lock_path, wait=False) as held:
+        if not held:
+            raise InputError(busy, path=Path(lock_path).parent)
         yield
-        return
-    lock_path = Path(lock_path)
-    try:
-        fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o644)
-    except OSError as exc:
-        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):  # a folder no job can write: nothing to guard
-            yield
-            return
-        raise InputError(f"cannot create a lock file ({exc.strerror or exc})", path=lock_path) from None
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise InputError(busy, path=lock_path.parent) from None
-        except OSError as exc:
-            if exc.errno not in NO_FLOCK_ERRNOS:
-                raise
-            warn_no_flock(lock_path, exc)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
 
 
 def remove_stale_temps(folder: str | Path, names: Iterable[str] | None = None) -> None:

@@ -198,7 +198,7 @@ def _record_truncated(out: Path, boxes: list[str]) -> None:
     from afford.imagery.crawl import SUMMARY_FILE
 
     summary = json.loads((out / SUMMARY_FILE).read_text(encoding="utf-8"))
-    summary["truncated_boxes"] = sorted(set(boxes))
+    summary["truncated_boxes"] = sorted(boxes)
     write_json_atomic(out / SUMMARY_FILE, summary)
 
 

@@ -14,7 +14,6 @@ import hashlib
 import json
 import os
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -23,10 +22,10 @@ import pandas as pd
 
 from afford._errors import DataNotFoundError, InputError
 from afford._io import (
-    NO_FLOCK_ERRNOS,
+    exclusive_lock,
     remove_stale_temps,
     sha256_file,
-    warn_no_flock,
+    shared_lock,
     write_json_atomic,
 )
 from afford.label.affordances import BY_NAME, TASK_NAMES
@@ -265,10 +264,10 @@ class ImageCache:
         # Held shared for as long as this object lives (its DataLoader workers open the file by name):
         # a job that builds another version of this size deletes only versions nobody holds. Builders
         # take turns on a lock of their own, so one never waits for another's whole training.
-        self._hold = _shared_hold(self.path.with_name(self.path.name + ".lock"))
+        self._hold = shared_lock(self.path.with_name(self.path.name + ".lock"))
         try:
             if not self.path.is_file():
-                with _exclusive(self.path.with_name(self.path.name + ".build.lock")):
+                with exclusive_lock(self.path.with_name(self.path.name + ".build.lock")):
                     if not self.path.is_file():  # the other job may have built it while we waited
                         self._build(workers or os.cpu_count() or 1, progress)
             self.array: np.ndarray = np.load(self.path, mmap_mode="r")
@@ -324,62 +323,10 @@ class ImageCache:
                 versions.setdefault(stale.name[: len(stale.name) - len(suffix)] + ".npy", []).append(stale)
         for name, files in versions.items():
             if name != self.path.name:
-                with _exclusive(self.path.with_name(name + ".lock"), wait=False) as free:
+                # not where no lock can be had: nobody could then say the version is unused
+                with exclusive_lock(self.path.with_name(name + ".lock"), wait=False, unlocked=False) as free:
                     for stale in files if free else ():
                         stale.unlink(missing_ok=True)
-
-
-# POSIX flock; where fcntl is unavailable there is no lock, and concurrent jobs are the user's to avoid.
-# Lock files are never deleted: a job may hold one open, and a new file by that name would be a second,
-# unrelated lock.
-
-
-def _shared_hold(lock_path: Path):
-    """An open file holding a shared ``flock`` on ``lock_path`` until it is closed (``None`` without fcntl)."""
-    try:
-        import fcntl
-    except ImportError:
-        return None
-    f = open(lock_path, "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_SH)
-    except OSError as exc:
-        f.close()
-        if exc.errno not in NO_FLOCK_ERRNOS:
-            raise
-        warn_no_flock(lock_path, exc)
-        return None
-    except BaseException:
-        f.close()
-        raise
-    return f
-
-
-@contextmanager
-def _exclusive(lock_path: Path, *, wait: bool = True):
-    """Hold an exclusive ``flock`` on ``lock_path`` (yield True), or, with ``wait`` off, yield False at once
-    when another job holds it."""
-    try:
-        import fcntl
-    except ImportError:
-        yield True
-        return
-    with open(lock_path, "a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
-        except BlockingIOError:
-            yield False
-            return
-        except OSError as exc:
-            if exc.errno not in NO_FLOCK_ERRNOS:
-                raise
-            warn_no_flock(lock_path, exc)
-            yield wait  # a build goes ahead; a stale version is kept (nobody can say it is unused)
-            return
-        try:
-            yield True
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def _cache_dir(root: Path, cache_dir: str | Path | None) -> Path:

@@ -423,13 +423,10 @@ def _task_figures(
     files: list[Path] = []
     title = f"{task} ({info.abbrev})"
     if info.kind in ("angle", "regression", "ordinal"):
-        limits = (-180.0, 180.0) if info.kind == "angle" else None
-        if info.kind == "ordinal":
-            limits = (0.5, 3.5)
-        shown = pred
+        limits, shown = ((0.5, 3.5) if info.kind == "ordinal" else None), pred
         if info.kind == "angle":  # each prediction at the true angle plus its wrapped error: 179 vs -179 sits by the line
             shown = true + wrap_deg(pred - true, decimals=None)
-            limits = (-180.0, 180.0) if not len(shown) else (min(-180.0, float(shown.min())), max(180.0, float(shown.max())))
+            limits = (float(shown.min(initial=-180.0)), float(shown.max(initial=180.0)))  # at least +-180
         files.append(F.scatter_pred_true(
             true, shown, fig_dir / f"{task}_scatter.png", title=title, unit=info.unit, limits=limits,
             jitter=0.15 if info.kind == "ordinal" else 0.0, seed=cfg.seed,
@@ -690,7 +687,7 @@ def evaluate(
                 figures[task] = _task_figures(task, res, true, pred, baseline.predict(len(true)),
                                               None if lanes_proba is None or task != "num_lanes" else lanes_proba[mask],
                                               rows[mask].reset_index(drop=True), dataset, fig_dir, config,
-                                              threshold=thresholds.get(task, 0.5))
+                                              threshold=thresholds[task])
         if lanes_proba is not None:
             for j, c in enumerate(NUM_LANES_CLASSES):
                 table[f"num_lanes_p{c}"] = lanes_proba[:, j]

@@ -44,11 +44,9 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import fcntl
 import json
 import logging
 import math
-import os
 import sqlite3
 import time
 from collections import deque
@@ -61,7 +59,13 @@ import cv2
 import numpy as np
 
 from afford._errors import AffordError, BadURLError, HTTPStatusError, InputError, NetworkError
-from afford._io import atomic_open, remove_stale_temps, write_bytes_atomic, write_json_atomic
+from afford._io import (
+    atomic_open,
+    job_lock,
+    remove_stale_temps,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 from afford.imagery.base import (
     PanoLink,
     Panorama,
@@ -216,7 +220,7 @@ class CrawlState:
         self.path = self.out_dir / STATE_FILE
         self.job = json.loads(json.dumps(dict(job), sort_keys=True, default=str))
         self._db: sqlite3.Connection | None = None
-        self._lock_fd: int | None = None
+        self._lock = contextlib.ExitStack()  # holds job_lock while the state is open
         self._done_seq = 0
         self._counts = {"pending": 0, "done": 0, "failed": 0}
 
@@ -234,13 +238,8 @@ class CrawlState:
             self.out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputError(f"cannot create the output folder ({exc.strerror or exc})", path=self.out_dir) from None
-        self._lock_fd = os.open(self.out_dir / ".crawl.lock", os.O_CREAT | os.O_RDWR, 0o644)
-        try:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(self._lock_fd)
-            self._lock_fd = None
-            raise InputError("another crawl is writing this folder; wait for it or use another --out", path=self.out_dir) from None
+        self._lock.enter_context(job_lock(self.out_dir / ".crawl.lock",
+                                          "another crawl is writing this folder; wait for it or use another --out"))
         try:
             self._open()
         except BaseException:
@@ -308,10 +307,7 @@ class CrawlState:
         if self._db is not None:
             self._db.close()
             self._db = None
-        if self._lock_fd is not None:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
-            self._lock_fd = None
+        self._lock.close()
 
     @property
     def db(self) -> sqlite3.Connection:

@@ -403,8 +403,8 @@ class MapillarySource:
             box = stack.pop()
             key = f"mapillary:list:{box.api_param()}"
             if skip(key):
-                if skip(key + "#truncated") and box not in self.truncated:  # listed full at the minimum size
-                    self.truncated.append(box)  # by an earlier run (or refill): still say so, once
+                if skip(key + "#truncated"):  # listed full at the minimum size by an earlier run (or refill)
+                    self._note_truncated(box)
                 continue
             if skip(key + "#split"):  # listed full in an earlier run: go straight to the quarters
                 stack.extend(reversed(box.quadrants()))
@@ -417,8 +417,7 @@ class MapillarySource:
                 stack.extend(reversed(box.quadrants()))
                 continue
             if full:
-                if box not in self.truncated:
-                    self.truncated.append(box)
+                self._note_truncated(box)
                 log.warning("Mapillary: box %s still returns a full page at the minimum size; "
                             "images there may be missing", box.api_param())
                 if done is not None:  # before the box's own step, so a resumed run reports it too
@@ -428,6 +427,11 @@ class MapillarySource:
             if done is not None:
                 done(key, fresh)
             yield from fresh
+
+    def _note_truncated(self, box: BBox) -> None:
+        """Record a box that stayed full at the minimum size, once per source (a refill lists again)."""
+        if box not in self.truncated:
+            self.truncated.append(box)
 
     def _wanted(self, image: MapillaryImage) -> bool:
         return image.is_pano or not self.config.panos_only

@@ -264,7 +264,7 @@ class RoadNetwork:
             if what == "segments":
                 lo, hi = np.minimum(self.seg_xy0, self.seg_xy1), np.maximum(self.seg_xy0, self.seg_xy1)
             elif what == "junctions":
-                lo = hi = self.node_xy[self.junction_nodes].reshape(-1, 2)
+                lo = hi = self.node_xy[self.junction_nodes]
             else:
                 raise ValueError(f"what must be 'segments' or 'junctions', not {what!r}")
             r = float(radius_m)

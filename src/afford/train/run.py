@@ -67,9 +67,10 @@ def load_checkpoint(path: str | Path, *, config: TrainConfig | None = None) -> d
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise InputError("not an afford checkpoint (no 'model'/'config' entries)", path=path)
     missing = [k for k in ("epoch", "step") if k not in ckpt]
-    if missing or not isinstance(ckpt["model"], dict):
-        what = f"no {'/'.join(repr(k) for k in missing)} entr{'ies' if len(missing) > 1 else 'y'}" if missing else "its 'model' is not a state dict"
-        raise InputError(f"not an afford checkpoint ({what})", path=path)
+    if missing:
+        raise InputError(f"not an afford checkpoint (no {', '.join(map(repr, missing))})", path=path)
+    if not isinstance(ckpt["model"], dict):
+        raise InputError("not an afford checkpoint (its 'model' is not a state dict)", path=path)
     if config is not None:
         check_compatible(TrainConfig.from_dict(ckpt["config"], where=path), config, where=path)
     return ckpt
